@@ -1,0 +1,72 @@
+"""`nord-verl check`: does verl see our registrations?
+
+verl loads plugins on ``import verl`` and only logs load errors at DEBUG level, so a
+broken install shows up much later as "Unknown advantage estimator". This check imports
+verl the way a trainer does, looks every nord_verl name up in verl's registries, and, if
+something is missing, imports :mod:`nord_verl.register` directly to show the real error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.metadata
+import os
+import sys
+import traceback
+
+# The names nord_verl.register puts into verl (DESIGN.md "Contracts").
+ADV_ESTIMATORS = ("dr_grpo",)
+POLICY_LOSSES = ("asym_clip",)
+REWARD_MANAGERS = ("nord_traj",)
+
+def registered_names() -> dict[str, bool]:
+    """``{"adv_estimator:dr_grpo": True, ...}`` for every name nord_verl registers, after ``import verl``."""
+    import verl  # noqa: F401  triggers the verl.plugins entry points
+    from verl.experimental.reward_loop.reward_manager.registry import REWARD_MANAGER
+    from verl.trainer.ppo.core_algos import ADV_ESTIMATOR_REGISTRY, POLICY_LOSS_REGISTRY
+
+    found = {f"adv_estimator:{n}": n in ADV_ESTIMATOR_REGISTRY for n in ADV_ESTIMATORS}
+    found |= {f"policy_loss:{n}": n in POLICY_LOSS_REGISTRY for n in POLICY_LOSSES}
+    found |= {f"reward_manager:{n}": n in REWARD_MANAGER for n in REWARD_MANAGERS}
+    return found
+
+
+def _version(dist: str) -> str:
+    try:
+        return importlib.metadata.version(dist)
+    except importlib.metadata.PackageNotFoundError:
+        return "not installed"
+
+
+def check_registrations(verbose: bool = True) -> dict[str, bool]:
+    found = registered_names()
+    if verbose:
+        for dist in ("nord-verl", "verl", "torch", "transformers", "ray", "vllm"):
+            print(f"{dist:14s} {_version(dist)}")
+        entry_points = [ep.value for ep in importlib.metadata.entry_points(group="verl.plugins")]
+        print(f"verl.plugins   {', '.join(entry_points) or 'none'}")
+        policy = os.getenv("VERL_USE_EXTERNAL_PLUGINS", "auto")
+        if policy.strip().lower() not in ("auto", "") and "nord_verl" not in policy:
+            print(f"warning: VERL_USE_EXTERNAL_PLUGINS={policy!r} excludes nord_verl")
+        for name, ok in found.items():
+            print(f"{'ok     ' if ok else 'MISSING'} {name}")
+    if not all(found.values()):
+        try:
+            import nord_verl.register  # noqa: F401
+        except Exception:
+            print("importing nord_verl.register failed:", file=sys.stderr)
+            traceback.print_exc()
+    return found
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--quiet", action="store_true", help="print nothing; the exit status tells (0 = all registered)")
+
+
+def main(args: argparse.Namespace) -> int:
+    found = check_registrations(verbose=not args.quiet)
+    if all(found.values()):
+        if not args.quiet:
+            print("all nord_verl names are registered in verl")
+        return 0
+    return 1
