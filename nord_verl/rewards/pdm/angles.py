@@ -1,0 +1,19 @@
+"""The two angle wraps of the official PDM code (specs/pdm_score.md §13.16).
+
+They differ at the boundary, so each call site uses the one the official code uses.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import numpy.typing as npt
+
+
+def normalize_angle(angle: npt.ArrayLike) -> np.ndarray:
+    """Wrap to [-pi, pi] via atan2(sin, cos) (NAVSIM `pdm_geometry_utils.normalize_angle`). [rad]"""
+    return np.arctan2(np.sin(angle), np.cos(angle))
+
+
+def principal_value(angle: npt.ArrayLike) -> np.ndarray:
+    """Wrap to [-pi, pi) as ((angle + pi) mod 2 pi) - pi (nuPlan `principal_value`). [rad]"""
+    return (np.asarray(angle) - (-np.pi)) % (2 * np.pi) + (-np.pi)
