@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# Turn one verl FSDP checkpoint step into a Hugging Face checkpoint (model + tokenizer + processor).
+#
+#   bash recipes/waymo/merge.sh ~/checkpoints/nord/waymo_sft/global_step_450
+#   bash recipes/waymo/merge.sh ~/checkpoints/nord/waymo_dr_grpo/global_step_160/actor ~/models/nord_waymo_rl
+#
+# SFT checkpoints keep the weights directly in global_step_N/; RL checkpoints in global_step_N/actor/.
+set -xeuo pipefail
+
+STEP_DIR=${1:?usage: merge.sh STEP_DIR [TARGET_DIR]}
+TARGET_DIR=${2:-$STEP_DIR/huggingface}
+BACKEND=${BACKEND:-fsdp}
+
+python3 -m verl.model_merger merge \
+  --backend "$BACKEND" \
+  --local_dir "$STEP_DIR" \
+  --target_dir "$TARGET_DIR"
+
+# The merged directory must carry the TRAJ tokenizer and nord_verl.json (codebook hash);
+# copy them from the step's huggingface/ folder when the merger did not.
+for f in nord_verl.json preprocessor_config.json tokenizer.json tokenizer_config.json chat_template.jinja; do
+  if [[ -f "$STEP_DIR/huggingface/$f" && ! -f "$TARGET_DIR/$f" ]]; then
+    cp "$STEP_DIR/huggingface/$f" "$TARGET_DIR/$f"
+  fi
+done
+python3 -c "import sys; from nord_verl.model.checkpoint import read_checkpoint_info; print(read_checkpoint_info(sys.argv[1]))" "$TARGET_DIR"

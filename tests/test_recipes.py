@@ -1,0 +1,233 @@
+"""The verl recipes compose against verl 0.9.1's installed configs and carry NoRD's settings.
+
+Composition goes through Hydra exactly as ``python -m verl.trainer.main_ppo --config-path
+recipes/<b> --config-name nord_<b>`` does, then through verl's own dataclass conversion and
+``validate_config`` — the checks ``main_ppo`` runs before it touches a GPU. The launch
+scripts are run with stub ``python3`` / ``torchrun`` executables that record their argv, and
+the recorded overrides are composed too, so a stale key in a script fails here.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import subprocess
+import sys
+import warnings
+from pathlib import Path
+
+import pytest
+
+hydra = pytest.importorskip("hydra")
+from hydra import compose, initialize_config_dir  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RECIPES = REPO / "recipes"
+
+# benchmark -> (RL config name, SFT config name, RL script, paper numbers)
+BENCHMARKS = {
+    "navsim": dict(rl="nord_navsim", sft="nord_sft_navsim", script="run_nord_navsim.sh",
+                   lr=5e-6, steps=160, batch=128, answer_tokens=8),
+    "waymo": dict(rl="nord_waymo", sft="nord_sft_waymo", script="run_nord_waymo.sh",
+                  lr=1e-6, steps=150, batch=256, answer_tokens=10),
+}
+
+
+def compose_recipe(benchmark: str, config_name: str, overrides: list[str] | None = None):
+    with initialize_config_dir(config_dir=str(RECIPES / benchmark), version_base=None):
+        return compose(config_name=config_name, overrides=list(overrides or []))
+
+
+def validate_like_main_ppo(cfg) -> None:
+    from verl.trainer.ppo.utils import need_critic, need_reference_policy
+    from verl.utils.config import validate_config
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "Disabled critic as adv_estimator != gae"
+        use_ref, use_critic = need_reference_policy(cfg), need_critic(cfg)
+        validate_config(cfg, use_reference_policy=use_ref, use_critic=use_critic)
+    assert not use_ref, "NoRD trains without KL, so no reference model may be created"
+    assert not use_critic
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+@pytest.mark.parametrize("algo", ["dr_grpo", "grpo"])
+def test_rl_recipe_composes_and_converts(benchmark: str, algo: str) -> None:
+    from verl.trainer.ppo.core_algos import ADV_ESTIMATOR_REGISTRY, POLICY_LOSS_REGISTRY
+    from verl.utils.config import omega_conf_to_dataclass
+    from verl.workers.config import FSDPActorConfig, RolloutConfig
+
+    paper = BENCHMARKS[benchmark]
+    cfg = compose_recipe(benchmark, paper["rl"], [f"algorithm.adv_estimator={algo}"])
+
+    actor = omega_conf_to_dataclass(cfg.actor_rollout_ref.actor)
+    rollout = omega_conf_to_dataclass(cfg.actor_rollout_ref.rollout)
+    algorithm = omega_conf_to_dataclass(cfg.algorithm)
+    assert isinstance(actor, FSDPActorConfig) and isinstance(rollout, RolloutConfig)
+    validate_like_main_ppo(cfg)
+
+    # The one-flag switch: only the estimator changes; grpo divides by the group std.
+    assert algorithm.adv_estimator == algo
+    assert algorithm.norm_adv_by_std_in_grpo is True
+    assert algorithm.use_kl_in_reward is False
+    if algo == "dr_grpo":
+        assert "dr_grpo" in ADV_ESTIMATOR_REGISTRY, "nord_verl.register did not run on `import verl`"
+    assert actor.policy_loss.loss_mode in POLICY_LOSS_REGISTRY
+
+    # NoRD RL settings (paper §4 and Supp. "RL Finetuning").
+    assert rollout.name == "vllm"
+    assert rollout.n == 8 and rollout.temperature == 1.0
+    assert rollout.val_kwargs.temperature == 0.01 and rollout.val_kwargs.do_sample and rollout.val_kwargs.n == 1
+    assert rollout.limit_images == 3
+    assert actor.strategy == "fsdp"
+    assert actor.policy_loss.loss_mode == "asym_clip"
+    assert (actor.clip_ratio_low, actor.clip_ratio_high) == (0.2, 0.1)
+    assert actor.loss_agg_mode == "seq-mean-token-sum-norm"
+    assert actor.loss_scale_factor == cfg.data.max_response_length  # a constant, not the padded length
+    assert actor.use_kl_loss is False and actor.entropy_coeff == 0
+    assert actor.optim.lr == pytest.approx(paper["lr"])
+    assert actor.optim.lr_warmup_steps_ratio == 0.0 and actor.optim.lr_scheduler_type == "constant"
+    assert cfg.trainer.total_training_steps == paper["steps"]
+    assert cfg.data.train_batch_size == paper["batch"]
+    assert cfg.data.train_batch_size % actor.ppo_mini_batch_size == 0
+
+    # Lengths fit 3 images at the prompt builder's pixel limit plus the answer and EOS.
+    vision_tokens = 3 * (401408 // (28 * 28))
+    assert cfg.data.max_prompt_length >= vision_tokens + 256
+    assert cfg.data.max_response_length >= paper["answer_tokens"] + 1
+    assert cfg.data.image_key == "images"
+
+    # nord_verl components are wired by name / package path, never by file path.
+    assert cfg.data.custom_cls.path == "pkg://nord_verl.data.dataset"
+    assert cfg.data.custom_cls.name == "NordDrivingDataset"
+    assert cfg.reward.reward_manager.source == "register" and cfg.reward.reward_manager.name == "nord_traj"
+    assert cfg.reward.custom_reward_function.path.startswith("pkg://nord_verl.")
+    assert cfg.trainer.experiment_name == f"nord_{benchmark}_{algo}"
+    assert cfg.trainer.rollout_data_dir and cfg.trainer.validation_data_dir
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+def test_sft_recipe_composes_against_sft_trainer_engine(benchmark: str) -> None:
+    from verl.utils.config import omega_conf_to_dataclass
+    from verl.workers.config import FSDPEngineConfig, FSDPOptimizerConfig
+
+    cfg = compose_recipe(benchmark, BENCHMARKS[benchmark]["sft"])
+    engine = omega_conf_to_dataclass(cfg.engine)
+    optim = omega_conf_to_dataclass(cfg.optim)
+    omega_conf_to_dataclass(cfg.checkpoint)
+    omega_conf_to_dataclass(cfg.profiler)
+    assert isinstance(engine, FSDPEngineConfig) and isinstance(optim, FSDPOptimizerConfig)
+
+    # Paper Supp. "Supervised Finetuning": lr 5e-5, cosine, warm-up 0.03, clip 1, bf16,
+    # gradient checkpointing, every component trained.
+    assert optim.lr == pytest.approx(5e-5)
+    assert optim.lr_scheduler_type == "cosine" and optim.lr_warmup_steps_ratio == pytest.approx(0.03)
+    assert optim.clip_grad == 1.0
+    assert engine.dtype == "bfloat16"
+    assert cfg.model.enable_gradient_checkpointing is True
+    assert cfg.model.lora_rank == 0
+    assert cfg.data.messages_key == "messages" and cfg.data.image_key == "images"
+    assert cfg.data.max_length >= 3 * 512 + 256
+    assert cfg.trainer.test_freq == 50
+
+
+def yaml_keys_without_comment(path: Path) -> list[str]:
+    """Keys whose previous non-blank line is not a comment (verl's config format rule)."""
+    lines = path.read_text().splitlines()
+    missing = []
+    for i, line in enumerate(lines):
+        if not re.match(r"^\s*[A-Za-z_][\w]*:", line):
+            continue
+        prev = next((p for p in reversed(lines[:i]) if p.strip()), "")
+        if not prev.strip().startswith("#"):
+            missing.append(f"{path.name}:{i + 1}: {line.strip()}")
+    return missing
+
+
+@pytest.mark.parametrize("path", sorted(RECIPES.glob("*/*.yaml")), ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_every_yaml_key_has_a_comment(path: Path) -> None:
+    assert yaml_keys_without_comment(path) == []
+
+
+SCRIPTS = sorted(RECIPES.glob("*/*.sh"))
+
+
+@pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
+def test_script_syntax_and_style(script: Path) -> None:
+    subprocess.run(["bash", "-n", str(script)], check=True)
+    text = script.read_text()
+    assert text.startswith("#!/usr/bin/env bash\n")
+    assert "set -xeuo pipefail" in text
+    assert '"$@"' in text or "${1:?" in text
+
+
+def record_launch(script: Path, tmp_path: Path, env: dict[str, str]) -> list[str]:
+    """Run ``script`` with stub python3 / torchrun that write their argv, one per line."""
+    bin_dir = tmp_path / "bin"
+    bin_dir.mkdir(exist_ok=True)
+    record = tmp_path / "argv.txt"
+    for name in ("python3", "torchrun"):
+        stub = bin_dir / name
+        stub.write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$@" > {shlex.quote(str(record))}\n')
+        stub.chmod(0o755)
+    run_env = {**os.environ, **env, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "HOME": str(tmp_path)}
+    subprocess.run(["bash", str(script), "trainer.project_name=from_cli"], check=True, env=run_env,
+                   capture_output=True)
+    return record.read_text().splitlines()
+
+
+def split_hydra_argv(argv: list[str]) -> tuple[Path, str, list[str]]:
+    config_path = Path(argv[argv.index("--config-path") + 1])
+    config_name = argv[argv.index("--config-name") + 1]
+    overrides = [a for a in argv if "=" in a and not a.startswith("--")]
+    return config_path, config_name, overrides
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+@pytest.mark.parametrize("algo", ["dr_grpo", "grpo"])
+def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) -> None:
+    paper = BENCHMARKS[benchmark]
+    argv = record_launch(RECIPES / benchmark / paper["script"], tmp_path, {"ALGO": algo})
+    assert argv[:2] == ["-m", "verl.trainer.main_ppo"]
+    config_path, config_name, overrides = split_hydra_argv(argv)
+    assert config_path == RECIPES / benchmark and config_name == paper["rl"]
+    assert overrides[-1] == "trainer.project_name=from_cli"  # "$@" passes through, last
+    cfg = compose_recipe(benchmark, config_name, overrides)
+    validate_like_main_ppo(cfg)
+    assert cfg.algorithm.adv_estimator == algo
+    assert cfg.actor_rollout_ref.model.path == f"{tmp_path}/models/nord_{benchmark}_sft"
+    assert cfg.data.train_files == f"{tmp_path}/data/nord/{benchmark}/rl_train.parquet"
+    assert cfg.actor_rollout_ref.actor.optim.lr == pytest.approx(paper["lr"])
+    assert cfg.trainer.total_training_steps == paper["steps"]
+
+
+def test_rl_script_rejects_unknown_algo(tmp_path: Path) -> None:
+    with pytest.raises(subprocess.CalledProcessError):
+        record_launch(RECIPES / "navsim" / "run_nord_navsim.sh", tmp_path, {"ALGO": "ppo"})
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+def test_sft_script_overrides_compose(benchmark: str, tmp_path: Path) -> None:
+    argv = record_launch(RECIPES / benchmark / "sft.sh", tmp_path, {"NGPUS_PER_NODE": "2"})
+    assert "--nproc-per-node=2" in argv
+    assert argv[argv.index("-m") + 1] == "verl.trainer.sft_trainer"
+    config_path, config_name, overrides = split_hydra_argv(argv)
+    overrides = [o for o in overrides if not o.startswith("--")]
+    cfg = compose_recipe(benchmark, config_name, overrides)
+    assert config_path == RECIPES / benchmark
+    assert cfg.trainer.n_gpus_per_node == 2
+    assert cfg.model.path == f"{tmp_path}/models/nord_qwen2_5_vl_3b_traj2048"
+    assert cfg.data.train_files == f"{tmp_path}/data/nord/{benchmark}/sft_train.parquet"
+
+
+def test_main_ppo_entry_point_resolves_recipe() -> None:
+    """The real ``verl.trainer.main_ppo`` Hydra app finds the recipe and verl's defaults (prints, no run)."""
+    out = subprocess.run(
+        [sys.executable, "-m", "verl.trainer.main_ppo", "--config-path", str(RECIPES / "navsim"),
+         "--config-name", "nord_navsim", "--cfg", "job", "--resolve", "algorithm.adv_estimator=grpo"],
+        check=True, capture_output=True, text=True, cwd=REPO,
+    ).stdout
+    assert "adv_estimator: grpo" in out
+    assert "loss_mode: asym_clip" in out
+    assert "experiment_name: nord_navsim_grpo" in out
