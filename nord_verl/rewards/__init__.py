@@ -1,0 +1,39 @@
+"""NoRD rewards: format r_f, length r_l, driving r_d (NAVSIM PDM score / WOD-E2E RFS), combined.
+
+Importing this package loads nothing heavy (no torch, no verl): the submodules are
+
+- :mod:`nord_verl.rewards.output_format`: r_f and r_l on decoded text;
+- :mod:`nord_verl.rewards.rfs`: the official WOD-E2E Rater Feedback Score, ADE, 10 Hz -> 4 Hz;
+- :mod:`nord_verl.rewards.waymo`: ``waymo_driving_scores`` of decoded trajectories;
+- :mod:`nord_verl.rewards.nord_reward`: ``r = (r_f + r_l + r_d) / 1.5`` dispatching on
+  ``data_source``, and verl's ``compute_score``;
+- :mod:`nord_verl.rewards.manager`: the verl reward-loop manager ``nord_traj`` (imports verl).
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "compute_score": "nord_verl.rewards.nord_reward",
+    "nord_reward": "nord_verl.rewards.nord_reward",
+    "nord_rewards": "nord_verl.rewards.nord_reward",
+    "load_codebook": "nord_verl.rewards.nord_reward",
+    "format_reward": "nord_verl.rewards.output_format",
+    "length_reward": "nord_verl.rewards.output_format",
+    "rater_feedback_score": "nord_verl.rewards.rfs",
+    "rater_feedback_score_batch": "nord_verl.rewards.rfs",
+    "normalized_rfs": "nord_verl.rewards.rfs",
+    "resample_10hz_to_4hz": "nord_verl.rewards.rfs",
+    "waymo_driving_scores": "nord_verl.rewards.waymo",
+}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        return getattr(importlib.import_module(_LAZY[name]), name)
+    raise AttributeError(f"module 'nord_verl.rewards' has no attribute {name!r}")
+
+
+__all__ = sorted(_LAZY)

@@ -1,0 +1,192 @@
+"""The verl reward-loop manager ``nord_traj``: NoRD rewards computed from response token ids.
+
+Select it with ``reward.reward_manager.name=nord_traj``. Unlike ``naive``, it never turns
+trajectory tokens into text and back: each response id is mapped to its TRAJ index through a
+lookup table built once from the tokenizer's vocabulary, so ``TRAJ_xxxx`` tokens count
+whether or not they were added as special tokens and however the tokenizer spaces them.
+Only the non-TRAJ, non-special ids are decoded, to apply the format rule: the output is
+well formed iff it holds at least one TRAJ token and everything else decodes to whitespace.
+
+Reward kwargs, read from ``reward.reward_kwargs`` and ``reward.custom_reward_function.reward_kwargs``
+(``+reward.reward_kwargs.codebook_path=...``): ``codebook_path`` (default: the shipped
+codebook of ``codebook_vocab_size``, 2048); any other key goes to the driving scorer.
+
+Setup errors raise at construction: a tokenizer without TRAJ tokens, TRAJ tokens that are not
+exactly ``TRAJ_0000 ... TRAJ_{V-1}`` for the codebook's V, or a checkpoint whose recorded
+codebook hash (``config.json`` key ``nord_codebook_hash``) differs from the codebook's.
+
+verl imports this module in every process (through ``nord_verl.register``), so it imports only
+verl's reward-loop base and numpy at module level, and registering twice is a no-op.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from verl.experimental.reward_loop.reward_manager.base import RewardManagerBase
+from verl.experimental.reward_loop.reward_manager.registry import REWARD_MANAGER, register
+
+logger = logging.getLogger(__name__)
+
+MANAGER_NAME = "nord_traj"
+CHECKPOINT_HASH_KEY = "nord_codebook_hash"  # key in the checkpoint's config.json
+_CODEBOOK_KWARGS = ("codebook_path", "codebook_vocab_size")
+
+
+@dataclass(frozen=True)
+class TrajTokenTable:
+    """Token id -> trajectory index for one tokenizer."""
+
+    traj_index: np.ndarray  # [len(tokenizer)] int64: TRAJ index, -1 for other tokens
+    is_special: np.ndarray  # [len(tokenizer)] bool: skipped like decode(skip_special_tokens=True)
+    vocab_size: int  # number of TRAJ tokens V (ids TRAJ_0000 ... TRAJ_{V-1})
+
+    @classmethod
+    def from_tokenizer(cls, tokenizer: Any) -> TrajTokenTable:
+        from nord_verl.trajectory.tokens import MAX_VOCAB_SIZE, TOKEN_PREFIX, is_token_string
+
+        name = getattr(tokenizer, "name_or_path", "") or type(tokenizer).__name__
+        size = len(tokenizer)
+        traj_index = np.full(size, -1, dtype=np.int64)
+        for piece, token_id in tokenizer.get_vocab().items():
+            if is_token_string(piece, MAX_VOCAB_SIZE) and token_id < size:
+                traj_index[token_id] = int(piece[len(TOKEN_PREFIX) :])
+        found = np.sort(traj_index[traj_index >= 0])
+        if found.size == 0:
+            raise ValueError(
+                f"tokenizer {name!r} has no TRAJ_dddd tokens: the checkpoint must be prepared with "
+                "`nord-verl prepare-checkpoint` (tokens added with add_tokens(..., special_tokens=False))"
+            )
+        if not np.array_equal(found, np.arange(found.size)):
+            missing = sorted(set(range(int(found[-1]) + 1)) - set(found.tolist()))[:5]
+            raise ValueError(
+                f"tokenizer {name!r}: its {found.size} TRAJ tokens are not exactly TRAJ_0000 ... "
+                f"TRAJ_{found.size - 1:04d} (missing e.g. {missing}, largest TRAJ_{int(found[-1]):04d})"
+            )
+        is_special = np.zeros(size, dtype=bool)
+        special_ids = [i for i in tokenizer.all_special_ids if 0 <= i < size]
+        is_special[special_ids] = True
+        return cls(traj_index=traj_index, is_special=is_special, vocab_size=int(found.size))
+
+    def parse(self, response_ids: np.ndarray, decode) -> tuple[tuple[int, ...], bool]:
+        """(TRAJ indices in order, well formed) of one response's valid ids ``[L]``;
+        ``decode(list[int]) -> str`` turns the other ids into text. Never raises on ids."""
+        ids = np.asarray(response_ids, dtype=np.int64).reshape(-1)
+        known = (ids >= 0) & (ids < self.traj_index.size)
+        traj = np.full(ids.shape, -1, dtype=np.int64)
+        traj[known] = self.traj_index[ids[known]]
+        token_ids = tuple(int(i) for i in traj[traj >= 0])
+        other = ids[known & (traj < 0)]
+        other = other[~self.is_special[other]]
+        rest = decode(other.tolist()) if other.size else ""
+        well_formed = bool(token_ids) and bool(known.all()) and not rest.split()
+        return token_ids, well_formed
+
+
+def _reward_kwargs(config: Any) -> dict[str, Any]:
+    reward_cfg = config.get("reward", {}) if hasattr(config, "get") else {}
+    merged: dict[str, Any] = {}
+    for source in (
+        (reward_cfg.get("custom_reward_function") or {}).get("reward_kwargs") or {},
+        reward_cfg.get("reward_kwargs") or {},
+    ):
+        for key, value in dict(source).items():
+            if key in merged and merged[key] != value:
+                raise ValueError(
+                    f"reward kwarg {key!r} is set twice with different values: {merged[key]!r} "
+                    f"(reward.custom_reward_function.reward_kwargs) and {value!r} (reward.reward_kwargs)"
+                )
+            merged[key] = value
+    return merged
+
+
+def recorded_codebook_hash(model_dir: str | Path | None) -> str | None:
+    """The codebook hash a prepared checkpoint records in ``config.json``, if any."""
+    if not model_dir:
+        return None
+    config_file = Path(model_dir) / "config.json"
+    if not config_file.is_file():
+        return None
+    try:
+        return json.loads(config_file.read_text()).get(CHECKPOINT_HASH_KEY)
+    except (OSError, ValueError) as err:
+        raise ValueError(f"cannot read {config_file}: {err}") from err
+
+
+class NordTrajRewardManager(RewardManagerBase):
+    """NoRD reward ``(r_f + r_l + r_d) / 1.5`` per rollout, from token ids, for verl's reward loop."""
+
+    def __init__(self, config, tokenizer, compute_score=None, reward_router_address=None, reward_model_tokenizer=None):
+        super().__init__(config, tokenizer, compute_score)
+        from nord_verl.rewards.nord_reward import DEFAULT_CODEBOOK_VOCAB, load_codebook
+
+        kwargs = _reward_kwargs(config)
+        custom_path = ((config.get("reward", {}) or {}).get("custom_reward_function") or {}).get("path")
+        if custom_path:
+            logger.warning(
+                "reward manager %s computes NoRD rewards itself; reward.custom_reward_function.path=%s "
+                "is used only for its reward_kwargs",
+                MANAGER_NAME,
+                custom_path,
+            )
+        self.table = TrajTokenTable.from_tokenizer(tokenizer)
+        self.codebook = load_codebook(
+            kwargs.get("codebook_path"), int(kwargs.get("codebook_vocab_size", DEFAULT_CODEBOOK_VOCAB))
+        )
+        if self.table.vocab_size != self.codebook.vocab_size:
+            raise ValueError(
+                f"tokenizer {getattr(tokenizer, 'name_or_path', '')!r} has {self.table.vocab_size} TRAJ tokens but "
+                f"the codebook ({kwargs.get('codebook_path') or 'shipped default'}) has {self.codebook.vocab_size}; "
+                "set +reward.reward_kwargs.codebook_path to the codebook the checkpoint was prepared with"
+            )
+        recorded = recorded_codebook_hash(getattr(tokenizer, "name_or_path", None))
+        if recorded is not None and recorded != self.codebook.codebook_hash:
+            raise ValueError(
+                f"checkpoint {tokenizer.name_or_path!r} records {CHECKPOINT_HASH_KEY}={recorded!r} but the "
+                f"reward codebook ({kwargs.get('codebook_path') or 'shipped default'}) has hash "
+                f"{self.codebook.codebook_hash!r}: the tokens would decode to other trajectories"
+            )
+        self.scorer_kwargs = {k: v for k, v in kwargs.items() if k not in _CODEBOOK_KWARGS}
+
+    def _decode_text(self, ids: list[int]) -> str:
+        return self.tokenizer.decode(ids, skip_special_tokens=True)
+
+    def score_ids(self, data_source: str, response_ids: np.ndarray, ground_truth: Any, extra_info: Mapping | None) -> dict:
+        """The reward dict of one response ``response_ids[L]`` (valid ids only)."""
+        from nord_verl.rewards.nord_reward import score_outputs
+        from nord_verl.rewards.output_format import ParsedOutput
+
+        token_ids, well_formed = self.table.parse(response_ids, self._decode_text)
+        parsed = ParsedOutput(token_ids=token_ids, well_formed=well_formed)
+        return score_outputs(data_source, [parsed], ground_truth, extra_info, self.codebook, **self.scorer_kwargs)[0]
+
+    async def run_single(self, data) -> dict:
+        data_item = data[-1:][0]  # several outputs of one trajectory: score the last, as verl's managers do
+        response_ids = data_item.batch["responses"]
+        response_length = response_ids.shape[-1]
+        valid_length = int(data_item.batch["attention_mask"][-response_length:].sum())
+        valid_ids = response_ids[:valid_length].cpu().numpy()
+        data_source = data_item.non_tensor_batch["data_source"]
+        ground_truth = data_item.non_tensor_batch["reward_model"]["ground_truth"]
+        extra_info = data_item.non_tensor_batch.get("extra_info", None) or {}
+        result = await self.loop.run_in_executor(
+            None, lambda: self.score_ids(data_source, valid_ids, ground_truth, extra_info)
+        )
+        return {"reward_score": result["score"], "reward_extra_info": result}
+
+
+def _register() -> None:
+    current = REWARD_MANAGER.get(MANAGER_NAME)
+    if current is None:
+        register(MANAGER_NAME)(NordTrajRewardManager)
+    elif (current.__module__, current.__qualname__) != (__name__, NordTrajRewardManager.__qualname__):
+        raise ValueError(f"verl reward manager name {MANAGER_NAME!r} is already taken by {current!r}")
+
+
+_register()
