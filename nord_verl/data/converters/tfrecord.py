@@ -1,0 +1,224 @@
+"""TFRecord files without TensorFlow: read (with CRC-32C checks), index and write.
+
+Framing of one record (specs/rfs.md §7.3), all little-endian::
+
+    uint64 length | uint32 masked_crc32c(length bytes) | payload | uint32 masked_crc32c(payload)
+
+Damage is handled as follows (the same rules for ``iter_records`` and ``index_records``):
+
+* a payload whose CRC does not match is a *corrupt record*; the framing around it is
+  intact, so with ``skip_corrupt=True`` it is counted and reading goes on with the next
+  record, otherwise :class:`CorruptRecordError` is raised;
+* a length whose CRC does not match means the framing itself is lost: nothing after it
+  can be located. It raises :class:`CorruptRecordError`; with ``skip_corrupt=True`` it is
+  counted as one corrupt record and the rest of the file is skipped;
+* a file that ends inside a record (a partly copied shard) raises
+  :class:`TruncatedRecordError`; with ``skip_corrupt=True`` the records before the cut are
+  kept, the cut one is counted in ``TFRecordStats.truncated`` and reading stops.
+
+Errors always name the file and the byte offset of the record header.
+"""
+
+from __future__ import annotations
+
+import os
+import struct
+from collections.abc import Iterable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+
+from nord_verl.data.converters.crc32c import masked_crc32c
+
+HEADER_BYTES = 12  # uint64 length + uint32 masked CRC of it
+FOOTER_BYTES = 4  # uint32 masked CRC of the payload
+
+
+class TFRecordError(ValueError):
+    """A TFRecord file that cannot be read as written; names the file and offset."""
+
+    def __init__(self, path: str | os.PathLike, offset: int, message: str):
+        self.path = str(path)
+        self.offset = offset
+        super().__init__(f"{self.path}: record at byte offset {offset}: {message}")
+
+
+class CorruptRecordError(TFRecordError):
+    """A CRC-32C mismatch on the length or the payload of a record."""
+
+
+class TruncatedRecordError(TFRecordError):
+    """The file ends inside a record."""
+
+
+@dataclass
+class TFRecordStats:
+    """Counts of one or more reads; ``problems`` holds one line per skipped record."""
+
+    records: int = 0
+    corrupt: int = 0
+    truncated: int = 0
+    problems: list[str] = field(default_factory=list)
+
+    def add(self, other: TFRecordStats) -> None:
+        self.records += other.records
+        self.corrupt += other.corrupt
+        self.truncated += other.truncated
+        self.problems.extend(other.problems)
+
+
+@dataclass(frozen=True)
+class RecordLocation:
+    """Where one record's payload lies, so it can be read again without a rescan."""
+
+    path: str
+    offset: int  # [byte] of the record header
+    length: int  # [byte] payload length
+
+    @property
+    def payload_offset(self) -> int:
+        return self.offset + HEADER_BYTES
+
+
+def _scan(
+    path: str | os.PathLike,
+    *,
+    read_payload: bool,
+    verify: bool,
+    skip_corrupt: bool,
+    stats: TFRecordStats | None,
+) -> Iterator[tuple[RecordLocation, bytes | None]]:
+    stats = stats if stats is not None else TFRecordStats()
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        offset = 0
+        while offset < size:
+            header = f.read(HEADER_BYTES)
+            if len(header) < HEADER_BYTES:
+                error = TruncatedRecordError(path, offset, f"{len(header)} header bytes, {HEADER_BYTES} expected")
+                if not skip_corrupt:
+                    raise error
+                stats.truncated += 1
+                stats.problems.append(str(error))
+                return
+            (length,) = struct.unpack_from("<Q", header, 0)
+            (length_crc,) = struct.unpack_from("<I", header, 8)
+            if verify and masked_crc32c(header[:8]) != length_crc:
+                error = CorruptRecordError(
+                    path, offset, f"length CRC mismatch (length field {length}); the rest of the file cannot be located"
+                )
+                if not skip_corrupt:
+                    raise error
+                stats.corrupt += 1
+                stats.problems.append(str(error))
+                return
+            remaining = size - offset - HEADER_BYTES
+            if length + FOOTER_BYTES > remaining:
+                error = TruncatedRecordError(
+                    path, offset, f"payload of {length} bytes + {FOOTER_BYTES} CRC bytes announced, {remaining} bytes left"
+                )
+                if not skip_corrupt:
+                    raise error
+                stats.truncated += 1
+                stats.problems.append(str(error))
+                return
+            location = RecordLocation(str(path), offset, length)
+            offset += HEADER_BYTES + length + FOOTER_BYTES
+            if not (read_payload or verify):
+                f.seek(offset)
+                stats.records += 1
+                yield location, None
+                continue
+            payload = f.read(length)
+            (payload_crc,) = struct.unpack("<I", f.read(FOOTER_BYTES))
+            if verify and masked_crc32c(payload) != payload_crc:
+                error = CorruptRecordError(path, location.offset, f"payload CRC mismatch ({length} bytes)")
+                if not skip_corrupt:
+                    raise error
+                stats.corrupt += 1
+                stats.problems.append(str(error))
+                continue
+            stats.records += 1
+            yield location, payload if read_payload else None
+
+
+def iter_records(
+    path: str | os.PathLike,
+    *,
+    verify: bool = True,
+    skip_corrupt: bool = False,
+    stats: TFRecordStats | None = None,
+) -> Iterator[bytes]:
+    """Yield every record payload of one TFRecord file (uncompressed), in file order.
+
+    ``verify`` checks both CRC-32Cs of every record; ``skip_corrupt`` and ``stats`` follow the
+    damage rules of this module's docstring.
+    """
+    for _, payload in _scan(path, read_payload=True, verify=verify, skip_corrupt=skip_corrupt, stats=stats):
+        yield payload  # type: ignore[misc]
+
+
+def iter_records_with_location(
+    path: str | os.PathLike,
+    *,
+    verify: bool = True,
+    skip_corrupt: bool = False,
+    stats: TFRecordStats | None = None,
+) -> Iterator[tuple[RecordLocation, bytes]]:
+    """Like :func:`iter_records`, with each payload's :class:`RecordLocation`."""
+    yield from _scan(path, read_payload=True, verify=verify, skip_corrupt=skip_corrupt, stats=stats)  # type: ignore[misc]
+
+
+def index_records(
+    path: str | os.PathLike,
+    *,
+    verify: bool = False,
+    skip_corrupt: bool = False,
+    stats: TFRecordStats | None = None,
+) -> list[RecordLocation]:
+    """Locations of every record. Without ``verify`` only the headers are read (fast)."""
+    return [
+        loc for loc, _ in _scan(path, read_payload=False, verify=verify, skip_corrupt=skip_corrupt, stats=stats)
+    ]
+
+
+def read_record(location: RecordLocation, *, verify: bool = True) -> bytes:
+    """Read one payload found earlier by :func:`index_records`."""
+    with open(location.path, "rb") as f:
+        f.seek(location.payload_offset)
+        payload = f.read(location.length)
+        footer = f.read(FOOTER_BYTES)
+    if len(payload) < location.length or len(footer) < FOOTER_BYTES:
+        raise TruncatedRecordError(location.path, location.offset, "file ends inside the record")
+    if verify and masked_crc32c(payload) != struct.unpack("<I", footer)[0]:
+        raise CorruptRecordError(location.path, location.offset, f"payload CRC mismatch ({location.length} bytes)")
+    return payload
+
+
+def encode_record(payload: bytes | bytearray | memoryview) -> bytes:
+    """One framed record (header, payload, footer) as bytes."""
+    length = struct.pack("<Q", len(payload))
+    return b"".join(
+        (
+            length,
+            struct.pack("<I", masked_crc32c(length)),
+            bytes(payload),
+            struct.pack("<I", masked_crc32c(payload)),
+        )
+    )
+
+
+def write_records(path: str | os.PathLike, payloads: Iterable[bytes | bytearray | memoryview]) -> int:
+    """Write payloads as one TFRecord file, atomically (temp file + rename). Returns the count."""
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+    count = 0
+    try:
+        with open(tmp, "wb") as f:
+            for payload in payloads:
+                f.write(encode_record(payload))
+                count += 1
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return count

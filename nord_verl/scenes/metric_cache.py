@@ -1,0 +1,315 @@
+"""NAVSIM v1.1 metric cache -> nord scene v1, without navsim or nuplan installed.
+
+A cache file is ``lzma(pickle(MetricCache))`` at
+``<cache>/<log_name>/unknown/<token>/metric_cache.pkl``, listed in ``<cache>/metadata/*.csv``
+(pdm_score.md §10.1). It is read with :mod:`nord_verl.scenes.safe_pickle`: every
+``nuplan.*`` / ``navsim.*`` class becomes an inert record, anything else is refused.
+The mapping to the record follows scene_schema.md "Converting a real cache to a record":
+
+* ego / ``pdm_closed``: the rear axle, which nuPlan recomputes from the stored box centre
+  as ``centre - rear_axle_to_center * (cos ψ, sin ψ)`` (the same arithmetic, so the same bits);
+* objects: per frame, the box recovered from the cached polygon (centre = corner mean,
+  heading from the rear edge to the front edge, length |FL-RL|, width |FL-FR|); in the
+  object's first frame the exact box of ``_unique_objects`` is used, which is the one the
+  scorer's collision and TTC logic reads. Type, velocity and height come from there too;
+* map, centerline and route lane ids as stored.
+"""
+
+from __future__ import annotations
+
+import csv
+import lzma
+import math
+import os
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import shapely
+
+from nord_verl.scenes.safe_pickle import PickleRecord, safe_load
+from nord_verl.scenes.scene import MAP_LAYERS, NUM_FRAMES, OBJECT_TYPES, SCENE_FORMAT, Scene, SceneFormatError, box_corners
+from nord_verl.vehicle import PACIFICA
+
+CACHE_FILE_NAME = "metric_cache.pkl"
+RECORD_MODULES = ("nuplan.", "navsim.")
+SCENARIO_TYPE_DIR = "unknown"  # NAVSIM's dummy scenario type folder (pdm_score.md §10.1)
+
+OBJECT_TYPE_NAMES = {value: name for name, value in OBJECT_TYPES.items()}  # nuPlan TrackedObjectType
+MAP_LAYER_NAMES = {value: name for name, value in MAP_LAYERS.items()}  # nuPlan SemanticMapLayer
+BOX_TOLERANCE = 1e-6  # [m] a first-frame polygon must match the unique object's box this well
+
+
+class MetricCacheError(ValueError):
+    """A metric-cache file whose content is not what NAVSIM v1.1 writes; names file and field."""
+
+
+def load_metric_cache(path: str | os.PathLike) -> PickleRecord:
+    """The ``MetricCache`` of one file as an inert record tree (no conversion)."""
+    path = Path(path)
+    try:
+        with lzma.open(path, "rb") as f:
+            cache = safe_load(f, record_modules=RECORD_MODULES, source=str(path))
+    except lzma.LZMAError as e:
+        raise MetricCacheError(f"{path}: not an lzma file ({e})") from None
+    if not isinstance(cache, PickleRecord) or cache.name != "MetricCache":
+        raise MetricCacheError(f"{path}: top-level object is {type(cache).__name__}, expected navsim MetricCache")
+    return cache
+
+
+def metric_cache_record(path: str | os.PathLike) -> dict[str, Any]:
+    """Read one metric-cache file into a nord scene v1 record (a JSON-ready dict)."""
+    path = Path(path)
+    return _Converter(path).record(load_metric_cache(path))
+
+
+def read_metric_cache(path: str | os.PathLike) -> Scene:
+    """Read one metric-cache file into a validated :class:`Scene`."""
+    return Scene.from_dict(metric_cache_record(path), source=str(path))
+
+
+def metric_cache_paths(cache_dir: str | os.PathLike) -> dict[str, Path]:
+    """Token -> cache file of a metric-cache folder.
+
+    Uses ``metadata/*.csv`` like NAVSIM's loader (the token is the folder above the file);
+    the paths there may be absolute paths of the caching machine, so each is resolved as
+    given, then relative to the folder above ``cache_dir``, then as the last four path
+    components under ``cache_dir``. Without metadata the folder is globbed.
+    """
+    cache_dir = Path(cache_dir)
+    if not cache_dir.is_dir():
+        raise FileNotFoundError(f"{cache_dir}: metric-cache folder not found")
+    csv_files = sorted((cache_dir / "metadata").glob("*.csv")) if (cache_dir / "metadata").is_dir() else []
+    if not csv_files:
+        return {p.parent.name: p for p in sorted(cache_dir.glob(f"*/{SCENARIO_TYPE_DIR}/*/{CACHE_FILE_NAME}"))}
+    paths: dict[str, Path] = {}
+    for csv_file in csv_files:
+        with csv_file.open(newline="") as f:
+            rows = list(csv.reader(f))
+        for line, row in enumerate(rows[1:], start=2):
+            if not row or not row[0].strip():
+                continue
+            listed = Path(row[0].strip())
+            if len(listed.parts) < 4:
+                raise MetricCacheError(f"{csv_file}: line {line}: {str(listed)!r} is not <log>/unknown/<token>/{CACHE_FILE_NAME}")
+            candidates = (listed, cache_dir.parent / listed, cache_dir.joinpath(*listed.parts[-4:]))
+            found = next((c for c in candidates if c.is_file()), None)
+            if found is None:
+                raise FileNotFoundError(f"{csv_file}: line {line}: cache file {str(listed)!r} not found (also looked in {cache_dir})")
+            paths[listed.parent.name] = found
+    return paths
+
+
+def iter_metric_cache_scenes(cache_dir: str | os.PathLike) -> Iterator[Scene]:
+    """Every scene of a metric-cache folder, in token order."""
+    for token, path in sorted(metric_cache_paths(cache_dir).items()):
+        yield read_metric_cache(path)
+
+
+# --------------------------------------------------------------------------- conversion
+
+
+class _Converter:
+    def __init__(self, path: Path):
+        self.path = path
+
+    def fail(self, field: str, message: str) -> MetricCacheError:
+        return MetricCacheError(f"{self.path}: {field}: {message}")
+
+    def expect(self, value: Any, name: str, field: str) -> PickleRecord:
+        if not isinstance(value, PickleRecord) or value.name != name:
+            got = value.name if isinstance(value, PickleRecord) else type(value).__name__
+            raise self.fail(field, f"expected a nuplan/navsim {name}, got {got}")
+        return value
+
+    def field(self, record: PickleRecord, key: str, field: str) -> Any:
+        if key not in record.state:
+            raise self.fail(field, f"{record.name} has no {key!r} (fields: {sorted(record.state)})")
+        return record.state[key]
+
+    def se2(self, value: Any, field: str) -> tuple[float, float, float]:
+        pose = self.expect(value, "StateSE2", field)
+        return (float(self.field(pose, "x", field)), float(self.field(pose, "y", field)), float(self.field(pose, "heading", field)))
+
+    def vector2d(self, value: Any, field: str) -> tuple[float, float]:
+        vector = self.expect(value, "StateVector2D", field)
+        return float(self.field(vector, "_x", field)), float(self.field(vector, "_y", field))
+
+    def vehicle_parameters(self, footprint: PickleRecord, field: str) -> tuple[float, float, float, float]:
+        """(width, front_length, rear_length, wheel_base) of a CarFootprint."""
+        params = self.expect(self.field(footprint, "_vehicle_parameters", field), "VehicleParameters", field + "._vehicle_parameters")
+        # VehicleParameters pickles through its constructor:
+        # (width, front_length, rear_length, cog_position_from_rear_axle, wheel_base, name, type, height)
+        if len(params.args) < 5:
+            raise self.fail(field + "._vehicle_parameters", f"expected >= 5 constructor arguments, got {len(params.args)}")
+        width, front, rear, _cog, wheel_base = (float(v) for v in params.args[:5])
+        return width, front, rear, wheel_base
+
+    def rear_axle(self, ego_state: Any, field: str) -> tuple[float, float, float]:
+        ego = self.expect(ego_state, "EgoState", field)
+        footprint = self.expect(self.field(ego, "_car_footprint", field), "CarFootprint", field + "._car_footprint")
+        cx, cy, heading = self.se2(self.field(footprint, "_center", field + "._car_footprint"), field + "._car_footprint._center")
+        _, front, rear = self.vehicle_parameters(footprint, field + "._car_footprint")[:3]
+        # nuPlan VehicleParameters.rear_axle_to_center and translate_longitudinally(center, -d)
+        distance = -abs((front + rear) / 2.0 - rear)
+        translation = np.array([distance * np.cos(heading), distance * np.sin(heading)])
+        return float(cx + translation[0]), float(cy + translation[1]), heading
+
+    def time_us(self, ego: PickleRecord, field: str) -> int:
+        time_point = self.expect(self.field(ego, "_time_point", field), "TimePoint", field + "._time_point")
+        return int(self.field(time_point, "time_us", field + "._time_point"))
+
+    def ego(self, ego_state: Any) -> dict[str, Any]:
+        x, y, heading = self.rear_axle(ego_state, "ego_state")
+        dynamic = self.expect(self.field(ego_state, "_dynamic_car_state", "ego_state"), "DynamicCarState", "ego_state._dynamic_car_state")
+        vx, vy = self.vector2d(self.field(dynamic, "_rear_axle_velocity_2d", "ego_state._dynamic_car_state"), "ego_state.velocity")
+        ax, ay = self.vector2d(
+            self.field(dynamic, "_rear_axle_acceleration_2d", "ego_state._dynamic_car_state"), "ego_state.acceleration"
+        )
+        return {"x": x, "y": y, "heading": heading, "vx": vx, "vy": vy, "ax": ax, "ay": ay, "time_us": self.time_us(ego_state, "ego_state")}
+
+    def vehicle(self, ego_state: PickleRecord) -> dict[str, float] | None:
+        footprint = self.field(ego_state, "_car_footprint", "ego_state")
+        width, front, rear, wheel_base = self.vehicle_parameters(footprint, "ego_state._car_footprint")
+        values = {"width": width, "front_length": front, "rear_length": rear, "wheel_base": wheel_base}
+        if all(math.isclose(v, getattr(PACIFICA, k), abs_tol=1e-9) for k, v in values.items()):
+            return None
+        return values
+
+    def pdm_closed(self, trajectory: Any) -> list[list[float]]:
+        trajectory = self.expect(trajectory, "InterpolatedTrajectory", "trajectory")
+        states = trajectory.arg(0)
+        if len(states) != NUM_FRAMES:
+            raise self.fail("trajectory", f"expected {NUM_FRAMES} ego states, got {len(states)}")
+        return [list(self.rear_axle(s, f"trajectory[{k}]")) for k, s in enumerate(states)]
+
+    def objects(self, observation: Any) -> list[dict[str, Any]]:
+        observation = self.expect(observation, "PDMObservation", "observation")
+        maps = self.field(observation, "_occupancy_maps", "observation")
+        unique = self.field(observation, "_unique_objects", "observation")
+        if len(maps) != NUM_FRAMES:
+            raise self.fail("observation._occupancy_maps", f"expected {NUM_FRAMES} frames, got {len(maps)}")
+        boxes: dict[str, list[list[float] | None]] = {token: [None] * NUM_FRAMES for token in unique}
+        for k, occupancy in enumerate(maps):
+            field = f"observation._occupancy_maps[{k}]"
+            occupancy = self.expect(occupancy, "PDMOccupancyMap", field)
+            tokens, geometries = list(occupancy.arg(0)), list(occupancy.arg(1))
+            if len(tokens) != len(geometries):
+                raise self.fail(field, f"{len(tokens)} tokens but {len(geometries)} polygons")
+            if not tokens:
+                continue
+            recovered = boxes_from_polygons(np.asarray(geometries, dtype=object), self.path, field)  # [n, 5]
+            for token, box in zip(tokens, recovered):
+                if token not in boxes:
+                    raise self.fail(field, f"track {token!r} is not in observation._unique_objects")
+                boxes[token][k] = box.tolist()
+        return [self.object_entry(token, unique[token], boxes[token]) for token in unique]
+
+    def object_entry(self, token: str, obj: Any, frames: list[list[float] | None]) -> dict[str, Any]:
+        field = f"observation._unique_objects[{token!r}]"
+        if not isinstance(obj, PickleRecord) or obj.name not in ("Agent", "StaticObject"):
+            raise self.fail(field, f"expected an Agent or StaticObject, got {getattr(obj, 'name', type(obj).__name__)}")
+        object_type = self.expect(self.field(obj, "_tracked_object_type", field), "TrackedObjectType", field + "._tracked_object_type")
+        type_value = int(object_type.arg(0))
+        if type_value not in OBJECT_TYPE_NAMES:
+            raise self.fail(field + "._tracked_object_type", f"unsupported TrackedObjectType {type_value}")
+        box = self.expect(self.field(obj, "_box", field), "OrientedBox", field + "._box")
+        x, y, heading = self.se2(self.field(box, "_center", field + "._box"), field + "._box._center")
+        exact = [x, y, heading, float(self.field(box, "_length", field + "._box")), float(self.field(box, "_width", field + "._box"))]
+        first = next((k for k, b in enumerate(frames) if b is not None), None)
+        if first is None:
+            raise self.fail(field, "the track is in no occupancy map")
+        corners_exact = box_corners(np.array(exact))  # [4, 2]
+        corners_cached = np.asarray(_box_polygon(frames[first]).exterior.coords)[:4]
+        if np.abs(corners_exact - corners_cached).max() <= BOX_TOLERANCE:
+            frames[first] = exact
+        velocity = [0.0, 0.0]
+        if obj.name == "Agent":
+            velocity = list(self.vector2d(self.field(obj, "_velocity", field), field + "._velocity"))
+        entry: dict[str, Any] = {"token": token, "type": OBJECT_TYPE_NAMES[type_value], "velocity": velocity}
+        height = box.get("_height")
+        if height is not None:
+            entry["height"] = float(height)
+        entry["boxes"] = frames
+        return entry
+
+    def map(self, drivable_map: Any) -> list[dict[str, Any]]:
+        drivable_map = self.expect(drivable_map, "PDMDrivableMap", "drivable_area_map")
+        ids, layers, geometries = drivable_map.arg(0), drivable_map.arg(1), drivable_map.arg(2)
+        if not len(ids) == len(layers) == len(geometries):
+            raise self.fail("drivable_area_map", f"{len(ids)} ids, {len(layers)} layers, {len(geometries)} polygons")
+        entries = []
+        for i, (map_id, layer, polygon) in enumerate(zip(ids, layers, geometries)):
+            field = f"drivable_area_map[{i}] (id {map_id!r})"
+            layer_value = int(self.expect(layer, "SemanticMapLayer", field).arg(0))
+            if layer_value not in MAP_LAYER_NAMES:
+                raise self.fail(field, f"SemanticMapLayer {layer_value} is not a v1.1 drivable-map layer {sorted(MAP_LAYER_NAMES)}")
+            parts = list(polygon.geoms) if isinstance(polygon, shapely.MultiPolygon) else [polygon]
+            for part in parts:
+                if not isinstance(part, shapely.Polygon):
+                    raise self.fail(field, f"expected a Polygon, got {part.geom_type}")
+                entry: dict[str, Any] = {
+                    "id": str(map_id),
+                    "layer": MAP_LAYER_NAMES[layer_value],
+                    "polygon": np.asarray(part.exterior.coords)[:, :2].tolist(),
+                }
+                if len(part.interiors):
+                    entry["holes"] = [np.asarray(r.coords)[:, :2].tolist() for r in part.interiors]
+                entries.append(entry)
+        return entries
+
+    def centerline(self, path: Any) -> list[list[float]]:
+        path = self.expect(path, "PDMPath", "centerline")
+        return [list(self.se2(p, f"centerline[{i}]")) for i, p in enumerate(path.arg(0))]
+
+    def record(self, cache: PickleRecord) -> dict[str, Any]:
+        token = self.path.parent.name
+        log_name = self.path.parent.parent.parent.name if len(self.path.parts) >= 4 else None
+        ego_state = self.expect(self.field(cache, "ego_state", "MetricCache"), "EgoState", "ego_state")
+        record: dict[str, Any] = {"format": SCENE_FORMAT, "token": token}
+        if log_name:
+            record["log_name"] = log_name
+        record["ego"] = self.ego(ego_state)
+        vehicle = self.vehicle(ego_state)
+        if vehicle is not None:
+            record["vehicle"] = vehicle
+        record["pdm_closed"] = self.pdm_closed(self.field(cache, "trajectory", "MetricCache"))
+        record["objects"] = self.objects(self.field(cache, "observation", "MetricCache"))
+        record["map"] = self.map(self.field(cache, "drivable_area_map", "MetricCache"))
+        record["centerline"] = self.centerline(self.field(cache, "centerline", "MetricCache"))
+        record["route_lane_ids"] = [str(r) for r in self.field(cache, "route_lane_ids", "MetricCache")]
+        return record
+
+
+def _box_polygon(box: list[float]) -> shapely.Polygon:
+    return shapely.polygons(box_corners(np.asarray(box, dtype=np.float64)))
+
+
+def boxes_from_polygons(polygons: np.ndarray, path: Path | str = "<cache>", field: str = "polygons") -> np.ndarray:
+    """Oriented boxes ``[n, 5]`` (x, y, heading, length, width) from box polygons (corners FL, RL, RR, FR)."""
+    counts = shapely.get_num_coordinates(polygons)
+    bad = np.flatnonzero(counts != 5)
+    if bad.size:
+        raise MetricCacheError(f"{path}: {field}[{bad[0]}]: expected a 4-corner box polygon, got {counts[bad[0]]} coordinates")
+    corners = shapely.get_coordinates(shapely.get_exterior_ring(polygons)).reshape(len(polygons), 5, 2)[:, :4]
+    front_left, rear_left, rear_right, front_right = (corners[:, i] for i in range(4))
+    center = corners.mean(axis=1)
+    forward = (front_left + front_right) / 2.0 - (rear_left + rear_right) / 2.0
+    heading = np.arctan2(forward[:, 1], forward[:, 0])
+    length = np.linalg.norm(front_left - rear_left, axis=1)
+    width = np.linalg.norm(front_left - front_right, axis=1)
+    return np.column_stack([center, heading, length, width])
+
+
+__all__ = [
+    "CACHE_FILE_NAME",
+    "MetricCacheError",
+    "SceneFormatError",
+    "boxes_from_polygons",
+    "iter_metric_cache_scenes",
+    "load_metric_cache",
+    "metric_cache_paths",
+    "metric_cache_record",
+    "read_metric_cache",
+]
