@@ -1,0 +1,409 @@
+"""verl parquet writers for driving samples: SFT rows for ``verl.trainer.sft_trainer`` and RL /
+validation / evaluation rows for ``verl.trainer.main_ppo``.
+
+Both row kinds take their prompt from :func:`nord_verl.data.prompt.build_messages`, so the text,
+the image order and the pixel limits are the same in SFT, RL and evaluation.
+
+SFT row (``MultiTurnSFTDataset``, ``data.messages_key=messages``, ``data.image_key=images``)::
+
+    sample_id, data_source,
+    messages = [{"role": "user", "content": "<image>...<image>...<image>..."},
+                {"role": "assistant", "content": "TRAJ_0242 TRAJ_0150 ..."}],
+    images   = [{"image": "images/x_front_left.jpg", "min_pixels": 784, "max_pixels": 401408}, ...]
+
+RL row (``RLHFDataset`` / :class:`nord_verl.data.dataset.NordDrivingDataset`)::
+
+    data_source ("navsim" | "waymo_e2e"), prompt = [user turn], images (as above), ability,
+    reward_model = {"style": "rule", "ground_truth": ...},
+    extra_info   = {"index", "split", "sample_id", "gt_tokens", ...}
+
+NAVSIM: ``ground_truth`` is the scene token and ``extra_info`` carries ``scene_token``,
+``scene_store`` and ``scene_path`` (exactly one of the last two is non-null). WaymoE2E:
+``ground_truth = {"rater_trajs", "rater_scores", "init_speed"}`` and ``extra_info`` carries
+``scenario_cluster``. ``gt_tokens`` is the ground-truth answer string, or null where the future
+is unknown.
+
+Images are stored as paths relative to the parquet file's directory by default (``image_mode
+"relative"``; resolved by the nord-verl dataset classes), as absolute paths (``"absolute"``;
+readable by verl's stock dataset classes) or as JPEG bytes inside the parquet (``"bytes"``; no
+shared file system needed). A sample that holds JPEG bytes gets them written to
+``<out_dir>/images/`` in the path modes.
+
+Writes are sharded (``<name>-00000.parquet``, ...), atomic (temporary file + rename) and
+resumable: a shard whose footer says it holds the same rows with the same settings is skipped.
+``<name>.shards.json`` lists the shards of a finished write.
+"""
+
+from __future__ import annotations
+
+import io
+import itertools
+import json
+import logging
+import os
+import re
+import tempfile
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+from tqdm.auto import tqdm
+
+from nord_verl.data.sample import CAMERAS, DrivingSample, NavsimSceneRef, SampleError
+from nord_verl.data.prompt import PromptConfig, answer_text, build_messages, get_codebook
+
+logger = logging.getLogger(__name__)
+
+IMAGE_MODES: tuple[str, ...] = ("relative", "absolute", "bytes")
+IMAGE_CHECKS: tuple[str, ...] = ("header", "decode", "none")
+METADATA_KEY = b"nord_verl"
+ABILITY = "driving"
+
+
+@dataclass(frozen=True)
+class WriterConfig:
+    """How rows are stored on disk."""
+
+    shard_size: int = 2048  # rows per parquet shard
+    image_mode: str = "relative"  # relative | absolute | bytes (see the module docstring)
+    image_root: str | None = None  # base of relative image paths inside the samples; None = cwd
+    images_subdir: str = "images"  # where JPEG bytes held by samples are written in the path modes
+    image_check: str = "header"  # header: open each image header; decode: decode fully; none
+    progress: bool = True  # tqdm progress bar
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.shard_size, int) or self.shard_size < 1:
+            raise ValueError(f"WriterConfig.shard_size must be a positive int, got {self.shard_size!r}")
+        if self.image_mode not in IMAGE_MODES:
+            raise ValueError(f"WriterConfig.image_mode must be one of {IMAGE_MODES}, got {self.image_mode!r}")
+        if self.image_check not in IMAGE_CHECKS:
+            raise ValueError(f"WriterConfig.image_check must be one of {IMAGE_CHECKS}, got {self.image_check!r}")
+
+
+@dataclass
+class WriteResult:
+    """What a write produced: the shard files (in order), rows, shards written and skipped."""
+
+    kind: str
+    shards: list[Path] = field(default_factory=list)
+    rows: int = 0
+    written: int = 0
+    skipped: int = 0
+
+    def hydra_list(self) -> str:
+        """The shards as a Hydra list for ``data.train_files=...`` / ``data.val_files=...``."""
+        return hydra_list(self.shards)
+
+    def __str__(self) -> str:
+        return (
+            f"{self.kind} parquet: {self.rows} rows in {len(self.shards)} shard(s) "
+            f"({self.written} written, {self.skipped} already complete)"
+        )
+
+
+def hydra_list(paths: Iterable[str | os.PathLike]) -> str:
+    """``['a.parquet','b.parquet']``: a file list for a Hydra override."""
+    return "[" + ",".join(f"'{os.fspath(p)}'" for p in paths) + "]"
+
+
+def read_manifest(out_dir: str | os.PathLike, name: str) -> list[Path]:
+    """The shard paths listed by ``<out_dir>/<name>.shards.json``."""
+    path = Path(out_dir) / f"{name}.shards.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no shard manifest; was the write of {name!r} finished?")
+    manifest = json.loads(path.read_text())
+    return [Path(out_dir) / shard for shard in manifest["shards"]]
+
+
+# ----------------------------------------------------------------------------- images
+
+
+def _safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._-]", "_", text)
+
+
+def _atomic_write_bytes(path: Path, data: bytes) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def check_image(source: str | os.PathLike | bytes, how: str, sample_id: str, field_name: str) -> None:
+    """Raise :class:`SampleError` unless ``source`` is a readable image (``how``: header / decode / none)."""
+    if how == "none":
+        return
+    from PIL import Image, UnidentifiedImageError
+
+    if isinstance(source, (str, os.PathLike)) and not os.path.isfile(source):
+        raise SampleError(sample_id, field_name, f"image file not found: {os.fspath(source)}")
+    handle = io.BytesIO(source) if isinstance(source, bytes) else source
+    where = "JPEG bytes" if isinstance(source, bytes) else os.fspath(source)
+    try:
+        with Image.open(handle) as image:
+            if image.width < 1 or image.height < 1:
+                raise SampleError(sample_id, field_name, f"image has no pixels: {where}")
+            if how == "decode":
+                image.load()
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
+        if isinstance(error, SampleError):
+            raise
+        raise SampleError(sample_id, field_name, f"unreadable image {where}: {error}") from None
+
+
+class _ImageStore:
+    """Turns the samples' images into verl image entries for one output directory."""
+
+    def __init__(self, out_dir: Path, config: WriterConfig):
+        self.out_dir = out_dir.resolve()
+        self.config = config
+        self.image_root = Path(config.image_root or os.getcwd()).resolve()
+
+    def entry(self, sample: DrivingSample, camera: str, image: str | bytes, prompt: PromptConfig) -> dict[str, Any]:
+        field_name = f"images.{camera}"
+        limits = {"min_pixels": prompt.min_pixels, "max_pixels": prompt.max_pixels}
+        if isinstance(image, bytes):
+            check_image(image, self.config.image_check, sample.sample_id, field_name)
+            if self.config.image_mode == "bytes":
+                return {"bytes": image, **limits}
+            path = self.out_dir / self.config.images_subdir / f"{_safe_name(sample.sample_id)}_{camera}.jpg"
+            _atomic_write_bytes(path, image)
+        else:
+            path = Path(image) if Path(image).is_absolute() else self.image_root / image
+            check_image(path, self.config.image_check, sample.sample_id, field_name)
+            if self.config.image_mode == "bytes":
+                return {"bytes": path.read_bytes(), **limits}
+        if self.config.image_mode == "absolute":
+            return {"image": str(path.resolve()), **limits}
+        return {"image": os.path.relpath(path.resolve(), self.out_dir), **limits}
+
+    def entries(self, sample: DrivingSample, prompt: PromptConfig) -> list[dict[str, Any]]:
+        return [self.entry(sample, camera, image, prompt) for camera, image in zip(CAMERAS, sample.images)]
+
+
+# ----------------------------------------------------------------------------- rows
+
+
+def sft_row(sample: DrivingSample, images: list[dict[str, Any]], prompt: PromptConfig, codebook=None) -> dict[str, Any]:
+    """One SFT row; ``images`` are the stored image entries of the sample."""
+    messages, _ = build_messages(sample, prompt, codebook)
+    messages.append({"role": "assistant", "content": answer_text(sample, prompt, codebook)})
+    return {"sample_id": sample.sample_id, "data_source": sample.benchmark, "messages": messages, "images": images}
+
+
+def rl_row(
+    sample: DrivingSample,
+    images: list[dict[str, Any]],
+    prompt: PromptConfig,
+    index: int,
+    split: str,
+    codebook=None,
+    require_scene: bool = True,
+) -> dict[str, Any]:
+    """One RL / validation / evaluation row (see the module docstring for the fields)."""
+    messages, _ = build_messages(sample, prompt, codebook)
+    gt_tokens = None if sample.future_poses is None else answer_text(sample, prompt, codebook)
+    extra_info: dict[str, Any] = {"index": index, "split": split, "sample_id": sample.sample_id, "gt_tokens": gt_tokens}
+    scene = sample.scene
+    if scene is None and require_scene:
+        what = "NAVSIM scene reference" if sample.benchmark == "navsim" else "WOD-E2E rater feedback"
+        raise SampleError(sample.sample_id, "scene", f"is missing; the RL reward needs the {what}")
+    if sample.benchmark == "navsim":
+        ref = scene if scene is not None else NavsimSceneRef(scene_token="")
+        ground_truth: Any = ref.scene_token or None
+        extra_info.update(scene_token=ground_truth, scene_store=ref.scene_store, scene_path=ref.scene_path)
+    else:
+        ground_truth = None if scene is None else scene.to_dict()
+        extra_info["scenario_cluster"] = sample.scenario_cluster
+    return {
+        "data_source": sample.benchmark,
+        "prompt": messages,
+        "images": images,
+        "ability": ABILITY,
+        "reward_model": {"style": "rule", "ground_truth": ground_truth},
+        "extra_info": extra_info,
+    }
+
+
+# ----------------------------------------------------------------------------- sharded writing
+
+
+def _shard_metadata(kind: str, settings: dict[str, Any], chunk: list[DrivingSample]) -> dict[str, Any]:
+    return {
+        "kind": kind,
+        "settings": settings,
+        "rows": len(chunk),
+        "first_sample_id": chunk[0].sample_id,
+        "last_sample_id": chunk[-1].sample_id,
+    }
+
+
+def _existing_metadata(path: Path) -> dict[str, Any] | None:
+    if not path.is_file():
+        return None
+    try:
+        raw = (pq.read_schema(path).metadata or {}).get(METADATA_KEY)
+    except (pa.ArrowInvalid, OSError):
+        return None
+    return None if raw is None else json.loads(raw)
+
+
+def _write_table(path: Path, rows: list[dict[str, Any]], metadata: dict[str, Any]) -> None:
+    table = pa.Table.from_pylist(rows)
+    table = table.replace_schema_metadata({**(table.schema.metadata or {}), METADATA_KEY: json.dumps(metadata)})
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _write_sharded(
+    samples: Iterable[DrivingSample],
+    out_dir: str | os.PathLike,
+    name: str,
+    kind: str,
+    settings: dict[str, Any],
+    writer: WriterConfig,
+    make_row: Callable[[DrivingSample, list[dict[str, Any]], int], dict[str, Any]],
+    prompt: PromptConfig,
+) -> WriteResult:
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if not re.fullmatch(r"[A-Za-z0-9._-]+", name):
+        raise ValueError(f"parquet name must be [A-Za-z0-9._-]+, got {name!r}")
+    store = _ImageStore(out, writer)
+    result = WriteResult(kind=kind)
+    seen: set[str] = set()
+    total = len(samples) if hasattr(samples, "__len__") else None
+    iterator = iter(samples)
+    bar = tqdm(total=total, desc=f"{kind} parquet {name}", unit="sample", disable=not writer.progress)
+    try:
+        for shard_index in itertools.count():
+            chunk = list(itertools.islice(iterator, writer.shard_size))
+            if not chunk:
+                break
+            for sample in chunk:
+                if not isinstance(sample, DrivingSample):
+                    raise TypeError(f"expected DrivingSample objects, got {type(sample).__name__}")
+                if sample.sample_id in seen:
+                    raise SampleError(sample.sample_id, "sample_id", f"appears twice in the input of {name!r}")
+                seen.add(sample.sample_id)
+            path = out / f"{name}-{shard_index:05d}.parquet"
+            metadata = _shard_metadata(kind, settings, chunk)
+            existing = _existing_metadata(path)
+            if existing is not None and (existing.get("kind"), existing.get("settings")) != (kind, settings):
+                raise ValueError(
+                    f"{path}: an earlier {existing.get('kind')} write used settings {existing.get('settings')}; "
+                    f"this {kind} write uses {settings}. Write to a new directory or delete the old shards."
+                )
+            if existing != metadata:
+                first_index = shard_index * writer.shard_size
+                rows = [
+                    make_row(sample, store.entries(sample, prompt), first_index + offset)
+                    for offset, sample in enumerate(chunk)
+                ]
+                _write_table(path, rows, metadata)
+                result.written += 1
+            else:
+                result.skipped += 1
+            result.shards.append(path)
+            result.rows += len(chunk)
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+    stale = sorted(p for p in out.glob(f"{name}-*.parquet") if p not in set(result.shards))
+    if stale:
+        logger.warning("%s: %d shard(s) from an earlier, longer write are not part of this one: %s", out, len(stale), stale)
+    manifest = {"kind": kind, "rows": result.rows, "shards": [p.name for p in result.shards], "settings": settings}
+    _atomic_write_bytes(out / f"{name}.shards.json", json.dumps(manifest, indent=1).encode())
+    logger.info("%s", result)
+    return result
+
+
+def _settings(writer: WriterConfig, prompt: PromptConfig, codebook, **extra: Any) -> dict[str, Any]:
+    """What a shard's content depends on (the codebook by content hash, not by path)."""
+    prompt_settings = {k: v for k, v in asdict(prompt).items() if k != "codebook_path"}
+    return {
+        "shard_size": writer.shard_size,
+        "image_mode": writer.image_mode,
+        "prompt": prompt_settings,
+        "codebook_hash": codebook.codebook_hash,
+        **extra,
+    }
+
+
+def write_sft_parquet(
+    samples: Iterable[DrivingSample],
+    out_dir: str | os.PathLike,
+    name: str = "train",
+    prompt: PromptConfig = PromptConfig(),
+    writer: WriterConfig = WriterConfig(),
+) -> WriteResult:
+    """Write SFT rows (user prompt + ground-truth answer); every sample needs ``future_poses``."""
+    codebook = get_codebook(prompt)
+    return _write_sharded(
+        samples,
+        out_dir,
+        name,
+        "sft",
+        _settings(writer, prompt, codebook),
+        writer,
+        lambda sample, images, index: sft_row(sample, images, prompt, codebook),
+        prompt,
+    )
+
+
+def write_rl_parquet(
+    samples: Iterable[DrivingSample],
+    out_dir: str | os.PathLike,
+    name: str = "train",
+    split: str | None = None,
+    prompt: PromptConfig = PromptConfig(),
+    writer: WriterConfig = WriterConfig(),
+    require_scene: bool = True,
+) -> WriteResult:
+    """Write RL rows (also the validation / evaluation format); ``split`` defaults to ``name``.
+
+    ``require_scene=False`` allows samples without a reward reference (e.g. generation-only
+    evaluation on a split without labels).
+    """
+    codebook = get_codebook(prompt)
+    split = name if split is None else split
+    return _write_sharded(
+        samples,
+        out_dir,
+        name,
+        "rl",
+        _settings(writer, prompt, codebook, split=split, require_scene=require_scene),
+        writer,
+        lambda sample, images, index: rl_row(sample, images, prompt, index, split, codebook, require_scene),
+        prompt,
+    )
+
+
+__all__ = [
+    "IMAGE_MODES",
+    "WriteResult",
+    "WriterConfig",
+    "check_image",
+    "hydra_list",
+    "read_manifest",
+    "rl_row",
+    "sft_row",
+    "write_rl_parquet",
+    "write_sft_parquet",
+]
