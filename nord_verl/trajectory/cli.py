@@ -1,0 +1,129 @@
+"""`nord-verl build-codebook`: build a k-disc codebook from 10 Hz poses, or rebuild a shipped one."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument(
+        "--default",
+        action="store_true",
+        help="rebuild the codebook shipped in nord_verl/assets from its seeded synthetic recipe "
+        "(nord_verl/trajectory/shipped.py); writes the same bytes as the shipped file",
+    )
+    source.add_argument(
+        "--input",
+        type=Path,
+        help="an .npz of 10 Hz poses (x [m], y [m], heading [rad], any world frame, 0.1 s apart): "
+        "either one array under --key of shape [N, T, 3], or several [T, 3] / [n, T, 3] arrays "
+        "(all arrays in the file are used when --key is not found)",
+    )
+    parser.add_argument("--key", default="poses_10hz", help="array name in --input holding [N, T, 3] poses")
+    parser.add_argument("--vocab-size", type=int, default=2048, help="number of tokens (512 and 2048 are shipped)")
+    parser.add_argument(
+        "--epsilon",
+        type=float,
+        default=None,
+        help="disc radius [m], mean corner distance of the final box; default 0.035 for 2048, 0.07 for 512",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the random anchor order")
+    parser.add_argument(
+        "--input-reference-point",
+        choices=("rear_axle", "center"),
+        default="rear_axle",
+        help="which body point the input poses track; box-centre poses are moved to the rear axle "
+        "(NAVSIM's reference point) before clustering",
+    )
+    parser.add_argument(
+        "--max-segments",
+        type=int,
+        default=None,
+        help="bound memory with a seeded uniform subsample of this many 0.5 s segments",
+    )
+    parser.add_argument("--description", default="", help="build-data description stored in the codebook metadata")
+    parser.add_argument(
+        "--output",
+        type=Path,
+        default=None,
+        help="output .npz; with --default it defaults to the shipped nord_verl/assets/kdisc_<V>.npz",
+    )
+    parser.add_argument(
+        "--verify",
+        action="store_true",
+        help="with --default: do not write, compare the rebuilt bytes with the shipped file and exit 1 if they differ",
+    )
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def _load_input(path: Path, key: str) -> list[np.ndarray]:
+    if not path.is_file():
+        raise SystemExit(f"--input {path}: no such file")
+    with np.load(path, allow_pickle=False) as archive:
+        if key in archive.files:
+            return [archive[key]]
+        if not archive.files:
+            raise SystemExit(f"--input {path}: the file holds no arrays")
+        return [archive[name] for name in archive.files]
+
+
+def main(args: argparse.Namespace) -> int:
+    from nord_verl.trajectory.codebook import KDiscCodebook, shipped_codebook_path
+
+    progress = not args.no_progress
+    if args.default:
+        from nord_verl.trajectory.shipped import SHIPPED_RECIPES, build_shipped
+
+        if args.vocab_size not in SHIPPED_RECIPES:
+            print(f"--vocab-size {args.vocab_size}: shipped sizes are {sorted(SHIPPED_RECIPES)}", file=sys.stderr)
+            return 2
+        codebook = build_shipped(args.vocab_size, progress=progress)
+        shipped = shipped_codebook_path(args.vocab_size)
+        if args.verify:
+            rebuilt = codebook.save(Path(_temporary_path(args.vocab_size)))
+            same = shipped.is_file() and rebuilt.read_bytes() == shipped.read_bytes()
+            rebuilt.unlink()
+            print(f"{shipped}: {'identical' if same else 'DIFFERS from the rebuild'} (rebuilt sha256 {codebook.codebook_hash})")
+            return 0 if same else 1
+        output = args.output or shipped
+    else:
+        if args.verify:
+            print("--verify works with --default only", file=sys.stderr)
+            return 2
+        if args.output is None:
+            print("--output is required with --input", file=sys.stderr)
+            return 2
+        logs = _load_input(args.input, args.key)
+        codebook = KDiscCodebook.build(
+            logs,
+            vocab_size=args.vocab_size,
+            epsilon=args.epsilon,
+            seed=args.seed,
+            input_reference_point=args.input_reference_point,
+            max_segments=args.max_segments,
+            description=args.description or f"{args.input.name} ({args.key})",
+            progress=progress,
+        )
+        output = args.output
+    codebook.save(output)
+    meta = codebook.metadata
+    print(
+        f"wrote {output}: {codebook.vocab_size} tokens, epsilon {codebook.epsilon} m, "
+        f"{meta['n_segments']} segments, {meta['covered_fraction']:.1%} covered by discs, "
+        f"{meta['n_farthest_point_tokens']} farthest-point tokens, sha256 {codebook.codebook_hash}"
+    )
+    return 0
+
+
+def _temporary_path(vocab_size: int) -> str:
+    import tempfile
+
+    handle = tempfile.NamedTemporaryFile(suffix=f"_kdisc_{vocab_size}.npz", delete=False)
+    handle.close()
+    return handle.name
