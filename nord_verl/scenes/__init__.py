@@ -3,3 +3,7 @@
 from nord_verl.scenes.scene import EgoState, Scene, SceneFormatError
 
 __all__ = ["EgoState", "Scene", "SceneFormatError"]
+from nord_verl.scenes.metric_cache import read_metric_cache  # noqa: E402
+from nord_verl.scenes.store import SceneStore, SceneStoreWriter, write_scene_store  # noqa: E402
+
+__all__ += ["SceneStore", "SceneStoreWriter", "read_metric_cache", "write_scene_store"]
