@@ -1,11 +1,11 @@
 """The verl reward-loop manager ``nord_traj``: NoRD rewards computed from response token ids.
 
-Select it with ``reward.reward_manager.name=nord_traj``. Unlike ``naive``, it never turns
-trajectory tokens into text and back: each response id is mapped to its TRAJ index through a
-lookup table built once from the tokenizer's vocabulary, so ``TRAJ_xxxx`` tokens count
-whether or not they were added as special tokens and however the tokenizer spaces them.
-Only the non-TRAJ, non-special ids are decoded, to apply the format rule: the output is
-well formed iff it holds at least one TRAJ token and everything else decodes to whitespace.
+Select it with ``reward.reward_manager.name=nord_traj``. Unlike ``naive``, it never decodes
+trajectory tokens: each response id is mapped to its TRAJ index through a lookup table built
+once from the tokenizer's vocabulary, so ``TRAJ_xxxx`` tokens count whether or not they were
+added as special tokens and however a tokenizer version spaces added tokens when decoding.
+The format and length rules of DESIGN.md are applied to the text the ids spell; only the
+short runs of non-TRAJ ids between TRAJ tokens are decoded (see :meth:`TrajTokenTable.parse`).
 
 Reward kwargs, read from ``reward.reward_kwargs`` and ``reward.custom_reward_function.reward_kwargs``
 (``+reward.reward_kwargs.codebook_path=...``): ``codebook_path`` (default: the shipped
@@ -23,8 +23,10 @@ from __future__ import annotations
 
 import json
 import logging
-from collections.abc import Mapping
+import re
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +39,11 @@ logger = logging.getLogger(__name__)
 MANAGER_NAME = "nord_traj"
 CHECKPOINT_HASH_KEY = "nord_codebook_hash"  # key in the checkpoint's config.json
 _CODEBOOK_KWARGS = ("codebook_path", "codebook_vocab_size")
+# compute_score modules whose NoRD reward this manager reproduces from ids
+_OWN_REWARD_FUNCTIONS = ("nord_verl.rewards", "reward_fns/waymo_rfs.py", "reward_fns/navsim_pdm.py")
+# the boundary rule of a valid token occurrence (nord_verl.trajectory.tokens.TOKEN_PATTERN)
+_ENDS_IN_WORD_CHAR = re.compile(r"\w\Z")
+_STARTS_WITH_DIGIT = re.compile(r"\d")
 
 
 @dataclass(frozen=True)
@@ -72,21 +79,40 @@ class TrajTokenTable:
         is_special = np.zeros(size, dtype=bool)
         special_ids = [i for i in tokenizer.all_special_ids if 0 <= i < size]
         is_special[special_ids] = True
+        is_special[traj_index >= 0] = False  # TRAJ tokens added as special still count
         return cls(traj_index=traj_index, is_special=is_special, vocab_size=int(found.size))
 
-    def parse(self, response_ids: np.ndarray, decode) -> tuple[tuple[int, ...], bool]:
-        """(TRAJ indices in order, well formed) of one response's valid ids ``[L]``;
-        ``decode(list[int]) -> str`` turns the other ids into text. Never raises on ids."""
+    def parse(self, response_ids: np.ndarray, decode: Callable[[list[int]], str]) -> tuple[tuple[int, ...], bool]:
+        """(TRAJ indices counted, well formed) of one response's valid ids ``[L]``.
+
+        Applies the text rules to the text the ids spell, with each TRAJ id standing for its
+        ``TRAJ_dddd`` string and ``decode(list[int]) -> str`` used only for the runs of other
+        ids between them (special ids dropped, as ``skip_special_tokens=True`` does):
+        a TRAJ id counts unless the text before it ends in a word character or the text after
+        it starts with a digit; the output is well formed iff it has a TRAJ id, every run is
+        whitespace, and consecutive TRAJ ids are separated by some whitespace. ``TRAJ_dddd``
+        spelled with ordinary tokens is not a token here (and so malformed). Ids outside the
+        tokenizer (vLLM never samples them) make the output malformed. Never raises on ids.
+        """
         ids = np.asarray(response_ids, dtype=np.int64).reshape(-1)
         known = (ids >= 0) & (ids < self.traj_index.size)
-        traj = np.full(ids.shape, -1, dtype=np.int64)
-        traj[known] = self.traj_index[ids[known]]
-        token_ids = tuple(int(i) for i in traj[traj >= 0])
-        other = ids[known & (traj < 0)]
-        other = other[~self.is_special[other]]
-        rest = decode(other.tolist()) if other.size else ""
-        well_formed = bool(token_ids) and bool(known.all()) and not rest.split()
-        return token_ids, well_formed
+        ids = ids[known]
+        ids = ids[~self.is_special[ids]]
+        traj = self.traj_index[ids]  # [L'] TRAJ index or -1
+        positions = np.flatnonzero(traj >= 0)
+        if positions.size == 0:
+            return (), False
+        bounds = np.concatenate([[-1], positions, [ids.size]])
+        runs = [decode(ids[a + 1 : b].tolist()) if b > a + 1 else "" for a, b in zip(bounds[:-1], bounds[1:])]
+        counted = tuple(
+            int(traj[p])
+            for i, p in enumerate(positions)
+            if not _ENDS_IN_WORD_CHAR.search(runs[i] if runs[i] or i == 0 else "0")
+            and not _STARTS_WITH_DIGIT.match(runs[i + 1])
+        )
+        separated = all(runs[1:-1])
+        well_formed = bool(known.all()) and separated and not any(run.split() for run in runs)
+        return counted, well_formed
 
 
 def _reward_kwargs(config: Any) -> dict[str, Any]:
@@ -128,7 +154,7 @@ class NordTrajRewardManager(RewardManagerBase):
 
         kwargs = _reward_kwargs(config)
         custom_path = ((config.get("reward", {}) or {}).get("custom_reward_function") or {}).get("path")
-        if custom_path:
+        if custom_path and not any(mark in str(custom_path) for mark in _OWN_REWARD_FUNCTIONS):
             logger.warning(
                 "reward manager %s computes NoRD rewards itself; reward.custom_reward_function.path=%s "
                 "is used only for its reward_kwargs",
@@ -153,8 +179,11 @@ class NordTrajRewardManager(RewardManagerBase):
                 f"{self.codebook.codebook_hash!r}: the tokens would decode to other trajectories"
             )
         self.scorer_kwargs = {k: v for k, v in kwargs.items() if k not in _CODEBOOK_KWARGS}
+        self._decode_one = lru_cache(maxsize=4096)(lambda i: tokenizer.decode([i], skip_special_tokens=True))
 
     def _decode_text(self, ids: list[int]) -> str:
+        if len(ids) == 1:  # mostly a single space between two TRAJ tokens
+            return self._decode_one(ids[0])
         return self.tokenizer.decode(ids, skip_special_tokens=True)
 
     def score_ids(self, data_source: str, response_ids: np.ndarray, ground_truth: Any, extra_info: Mapping | None) -> dict:
