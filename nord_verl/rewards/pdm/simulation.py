@@ -150,13 +150,13 @@ def simulate_reference(
     reference = np.ascontiguousarray(reference[..., :3])
 
     tracker = BatchLQRTracker(reference, lqr)
-    states = np.empty((len(reference), num_states, NUM_STATE_COLUMNS), dtype=np.float64)
-    states[:, 0] = initial_state
+    columns = np.empty((num_states, NUM_STATE_COLUMNS, len(reference)), dtype=np.float64)  # [T, 11, G]
+    columns[0] = initial_state[:, None]
     dt = time.sim_step_s
     for step in range(num_states - 1):
-        accel, steering_rate = tracker.command(step, states[:, step])
-        states[:, step + 1] = propagate(states[:, step], accel, steering_rate, dt, bicycle)
-    return states
+        accel, steering_rate = tracker.command(step, columns[step])
+        propagate(columns[step], accel, steering_rate, dt, bicycle, out=columns[step + 1])
+    return columns.transpose(2, 0, 1).copy()
 
 
 def simulate_batch(
@@ -175,7 +175,7 @@ def simulate_batch(
 def _check_finite(array: np.ndarray, name: str) -> None:
     if not np.all(np.isfinite(array)):
         bad = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
-        raise ValueError(f"{name}: non-finite value {array[bad]!r} at index {bad}")
+        raise ValueError(f"{name}: non-finite value {float(array[bad])} at index {bad}")
 
 
 def _check_initial_state(initial_state: npt.ArrayLike) -> np.ndarray:
