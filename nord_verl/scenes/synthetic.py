@@ -272,7 +272,7 @@ def _build_intersection_scene(family: str, rng: np.random.Generator, cfg: WorldC
     w = cfg.lane_width
     t = np.arange(NUM_FRAMES) * DT
     half = w  # half width of each two-lane road
-    x_c = rng.uniform(18.0, 40.0)  # crossing road centre line, ego road divider at y = w / 2
+    x_c = rng.uniform(16.0, 26.0)  # crossing road centre line (the turn starts within 4 s), ego divider at y = w / 2
     y_mid = w / 2
     overlap = 0.5  # [m] roadblocks reach into the junction so no seam remains
     box = lambda x0, y0, x1, y1: shapely.box(min(x0, x1), min(y0, y1), max(x0, x1), max(y0, y1))
@@ -300,11 +300,11 @@ def _build_intersection_scene(family: str, rng: np.random.Generator, cfg: WorldC
     connectors["straight"] = _straight_path(cfg)
     junction = box(x_c - half, y_mid - half, x_c + half, y_mid + half)
     # kerb fillets: the turning part of each turn connector, widened a little, is junction area
-    fillets = []
+    fillets, fillet_rows = [], {}
     for name in ("left", "right"):
         path = connectors[name]
-        turning = (np.abs(path.heading) > 0.02) & (np.abs(np.abs(path.heading) - np.pi / 2) > 0.02)
-        fillets.append(shapely.buffer(shapely.LineString(path.xy[turning]), w / 2 + 0.8, cap_style="flat"))
+        fillet_rows[name] = (np.abs(path.heading) > 0.02) & (np.abs(np.abs(path.heading) - np.pi / 2) > 0.02)
+        fillets.append(shapely.buffer(shapely.LineString(path.xy[fillet_rows[name]]), w / 2 + 0.8, cap_style="flat"))
     polygons.append(("50", "intersection", shapely.unary_union([junction, *fillets])))
     command = COMMAND_OF_FAMILY[family]
     route = connectors[command]
@@ -312,8 +312,12 @@ def _build_intersection_scene(family: str, rng: np.random.Generator, cfg: WorldC
     polygons.append(("51", "lane_connector", shapely.buffer(route.line(), w / 2, cap_style="flat")))
     speed_limit = float(rng.uniform(cfg.speed_limit_min, cfg.speed_limit_max))
     scene = LocalScene(family, command, route, cfg.behind, polygons, ["11", "51", exit_lane], speed_limit=speed_limit)
-    # waiting cross traffic at the stop lines of the crossing road, and pedestrians at the corners
-    for i, (y_stop, heading, lane_x) in enumerate(((y_mid - half - 4.0, np.pi / 2, x_c + w / 2), (y_mid + half + 4.0, -np.pi / 2, x_c - w / 2))):
+    # waiting cross traffic on the crossing road, queued clear of the turns (a right turn meets
+    # the south queue head-on, so that one waits further back), and
+    # pedestrians at the corners
+    south_stop = float(connectors["right"].xy[fillet_rows["right"], 1].min()) - 15.0
+    north_stop = float(connectors["left"].xy[fillet_rows["left"], 1].max()) + 3.0
+    for i, (y_stop, heading, lane_x) in enumerate(((south_stop, np.pi / 2, x_c + w / 2), (north_stop, -np.pi / 2, x_c - w / 2))):
         if rng.random() < 0.6:
             length, width = _vehicle_size(rng)
             b = np.array([lane_x, y_stop - np.sign(np.sin(heading)) * length / 2, heading, length, width])
@@ -427,8 +431,10 @@ def make_scene(seed: int, family: str | None = None, config: WorldConfig = World
         raise ValueError(f"make_scene: family={family!r} is not one of {FAMILIES}")
     builder = _build_intersection_scene if family in ("turn_left", "turn_right", "cross_straight") else _build_road_scene
     v0 = float(rng.uniform(config.speed_min, config.speed_max))
-    if family == "stopped_lead" or family.startswith("turn"):
+    if family == "stopped_lead":
         v0 = min(v0, 9.0)
+    if family in ("turn_left", "turn_right"):
+        v0 = float(rng.uniform(config.speed_min, 7.0))
     local = builder(family, rng, config, v0)
     s, v = expert_speed_profile(local, v0, config)
     poses_local = local.route.at(s)  # [51, 3] rear axle, t = 0 .. 5 s
