@@ -42,7 +42,7 @@ SHIPPED_VOCAB_SIZES = (512, 2048)
 DEFAULT_EPSILON = {2048: 0.035, 512: 0.07}  # [m] mean corner distance; see docs/tokenizer.md
 _CANDIDATES = 8  # KD-tree neighbours re-ranked exactly per query; fewer ones fall back to brute force
 _CERTIFY_SLACK = 1.0 - 1e-9  # float rounding between embedding and corner distances
-_BRUTE_FORCE_CHUNK = 4096  # queries per brute-force block ([chunk, V] distances)
+_BRUTE_FORCE_CHUNK = 256  # queries per brute-force block ([chunk, V] distances)
 
 
 @dataclass(frozen=True)
@@ -334,14 +334,17 @@ class KDiscCodebook:
         path = Path(path)
         try:
             with np.load(path, allow_pickle=False) as archive:
-                missing = {"poses", "box", "metadata"} - set(archive.files)
-                if missing:
-                    raise ValueError(f"{path}: not a k-disc codebook, missing arrays {sorted(missing)}")
-                poses = archive["poses"]
-                box_array = archive["box"]
-                metadata = json.loads(str(archive["metadata"]))
-        except (OSError, zipfile.BadZipFile) as error:
-            raise ValueError(f"{path}: cannot read k-disc codebook ({error})") from error
+                arrays = {name: archive[name] for name in ("poses", "box", "metadata") if name in archive.files}
+        except (OSError, ValueError, zipfile.BadZipFile, AttributeError) as error:
+            raise ValueError(f"{path}: cannot read a k-disc codebook ({error})") from error
+        missing = {"poses", "box", "metadata"} - set(arrays)
+        if missing:
+            raise ValueError(f"{path}: not a k-disc codebook, missing arrays {sorted(missing)}")
+        poses, box_array = arrays["poses"], arrays["box"]
+        try:
+            metadata = json.loads(str(arrays["metadata"]))
+        except json.JSONDecodeError as error:
+            raise ValueError(f"{path}: metadata is not JSON ({error})") from error
         if metadata.get("format") != FORMAT or metadata.get("format_version") != FORMAT_VERSION:
             raise ValueError(
                 f"{path}: metadata format is {metadata.get('format')!r} v{metadata.get('format_version')}, "
