@@ -193,8 +193,10 @@ def average_displacement_errors(
     mean Euclidean error over 4 Hz waypoints 0..11 and 0..19 (specs/rfs.md §4, [U])."""
     best = raters.trajs[..., int(np.argmax(raters.scores)), :, :]  # [T, 2]
     dist = np.linalg.norm(np.asarray(pred_xy, dtype=np.float64) - best, axis=-1)  # [..., T]
+    # a running sum adds in the same order for any batch shape, unlike mean's pairwise blocks
+    running = np.cumsum(dist, axis=-1)
     k3, k5 = (int(i) for i in config.horizon_indices)
-    return dist[..., : k3 + 1].mean(axis=-1), dist[..., : k5 + 1].mean(axis=-1)
+    return running[..., k3] / (k3 + 1), running[..., k5] / (k5 + 1)
 
 
 # 10 Hz pose j (0-based) is at t = 0.1·(j+1) s; 4 Hz waypoint k at t = 0.25·(k+1) s. In units
