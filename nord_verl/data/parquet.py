@@ -138,26 +138,34 @@ def _atomic_write_bytes(path: Path, data: bytes) -> None:
         raise
 
 
-def check_image(source: str | os.PathLike | bytes, how: str, sample_id: str, field_name: str) -> None:
-    """Raise :class:`SampleError` unless ``source`` is a readable image (``how``: header / decode / none)."""
+def image_problem(source: str | os.PathLike | bytes, how: str) -> str | None:
+    """Why ``source`` (a path or encoded bytes) is not a readable image, or ``None`` if it is.
+
+    ``how``: ``header`` opens the header only, ``decode`` decodes the pixels, ``none`` skips.
+    """
     if how == "none":
-        return
+        return None
     from PIL import Image, UnidentifiedImageError
 
     if isinstance(source, (str, os.PathLike)) and not os.path.isfile(source):
-        raise SampleError(sample_id, field_name, f"image file not found: {os.fspath(source)}")
-    handle = io.BytesIO(source) if isinstance(source, bytes) else source
-    where = "JPEG bytes" if isinstance(source, bytes) else os.fspath(source)
+        return f"image file not found: {os.fspath(source)}"
+    where = f"{len(source)} image bytes" if isinstance(source, bytes) else os.fspath(source)
     try:
-        with Image.open(handle) as image:
+        with Image.open(io.BytesIO(source) if isinstance(source, bytes) else source) as image:
             if image.width < 1 or image.height < 1:
-                raise SampleError(sample_id, field_name, f"image has no pixels: {where}")
+                return f"image has no pixels: {where}"
             if how == "decode":
                 image.load()
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as error:
-        if isinstance(error, SampleError):
-            raise
-        raise SampleError(sample_id, field_name, f"unreadable image {where}: {error}") from None
+        return f"unreadable image ({where}): {error}"
+    return None
+
+
+def check_image(source: str | os.PathLike | bytes, how: str, sample_id: str, field_name: str) -> None:
+    """Raise :class:`SampleError` naming the sample and field unless ``source`` is a readable image."""
+    problem = image_problem(source, how)
+    if problem is not None:
+        raise SampleError(sample_id, field_name, problem)
 
 
 class _ImageStore:
@@ -400,6 +408,7 @@ __all__ = [
     "WriteResult",
     "WriterConfig",
     "check_image",
+    "image_problem",
     "hydra_list",
     "read_manifest",
     "rl_row",

@@ -1,0 +1,258 @@
+"""nord-verl parquet through verl's own dataset code: RL (create_rl_dataset + collate_fn + the
+agent loop's class methods), SFT (MultiTurnSFTDataset), and a tiny Qwen2.5-VL forward pass."""
+
+from __future__ import annotations
+
+import asyncio
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _data_helpers import CAMERA_COLOURS, make_sample, small_codebook_config, write_camera_images  # noqa: E402
+
+from nord_verl.data.dataset import DatasetRowError, NordDrivingDataset, NordSFTDataset  # noqa: E402
+from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet  # noqa: E402
+from nord_verl.data.prompt import answer_text, build_messages, inference_messages  # noqa: E402
+from nord_verl.data.sample import CAMERAS  # noqa: E402
+
+pytest.importorskip("qwen_vl_utils")
+
+LEGACY_DATA_YAML = Path(__import__("verl").__file__).parent / "trainer" / "config" / "data" / "legacy_data.yaml"
+# 64 x 36 images -> smart_resize(36, 64, factor 28, min 784) = 28 x 56: 2 merged patches -> 2 image tokens
+IMAGE_TOKENS_PER_CAMERA = 2
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data_verl")
+    prompt = small_codebook_config(root / "codebook")
+    samples = [
+        make_sample("nav_left", write_camera_images(root / "raw", "nav_left"), yaw_rate=0.15, command="left"),
+        make_sample("nav_straight", write_camera_images(root / "raw", "nav_straight"), speed=8.0),
+        make_sample("nav_right", write_camera_images(root / "raw", "nav_right"), yaw_rate=-0.2, command="right"),
+    ]
+    quiet = {"progress": False}
+    paths = {
+        "rl": write_rl_parquet(samples, root / "rl", name="val", prompt=prompt, writer=WriterConfig(**quiet)).shards,
+        "sft": write_sft_parquet(samples, root / "sft", prompt=prompt, writer=WriterConfig(**quiet)).shards,
+        "sft_abs": write_sft_parquet(
+            samples, root / "sft_abs", prompt=prompt, writer=WriterConfig(image_mode="absolute", **quiet)
+        ).shards,
+        "sft_bytes": write_sft_parquet(
+            samples, root / "sft_bytes", prompt=prompt, writer=WriterConfig(image_mode="bytes", **quiet)
+        ).shards,
+    }
+    from nord_verl.model.tiny import build_tiny_processor
+
+    return {"root": root, "prompt": prompt, "samples": samples, "paths": paths, "processor": build_tiny_processor()}
+
+
+def rl_data_config(cache_dir: Path | None = None, **overrides):
+    config = OmegaConf.load(LEGACY_DATA_YAML)
+    config.custom_cls.path = "pkg://nord_verl.data.dataset"
+    config.custom_cls.name = "NordDrivingDataset"
+    config.shuffle = False
+    config.max_prompt_length = 4096
+    config.cache_dir = str(cache_dir) if cache_dir is not None else None
+    for key, value in overrides.items():
+        OmegaConf.update(config, key, value, force_add=True)
+    return config
+
+
+def rl_dataset(world, files=None, **overrides):
+    from verl.trainer.ppo.utils import create_rl_dataset
+
+    processor = world["processor"]
+    files = [str(p) for p in (files or world["paths"]["rl"])]
+    config = rl_data_config(cache_dir=world["root"] / "cache", **overrides)
+    return create_rl_dataset(files, config, processor.tokenizer, processor)
+
+
+def sft_config(**overrides):
+    config = OmegaConf.create(
+        {"pad_mode": "right", "max_length": 512, "truncation": "error", "messages_key": "messages", "image_key": "images"}
+    )
+    for key, value in overrides.items():
+        OmegaConf.update(config, key, value, force_add=True)
+    return config
+
+
+def mean_colour(image) -> np.ndarray:
+    return np.asarray(image.convert("RGB"), dtype=np.float64).reshape(-1, 3).mean(axis=0)
+
+
+def test_create_rl_dataset_and_collate_give_three_cameras_in_order_and_the_prompt_text(world):
+    from verl.utils.dataset.rl_dataset import collate_fn
+
+    dataset = rl_dataset(world)
+    assert type(dataset) is NordDrivingDataset and len(dataset) == 3
+    batch = collate_fn([dataset[i] for i in range(len(dataset))])
+    for i, sample in enumerate(world["samples"]):
+        (message,) = batch["raw_prompt"][i]
+        assert message["role"] == "user"
+        items = message["content"]
+        images = [item for item in items if item["type"] == "image"]
+        assert [Path(item["image"]).name for item in images] == [f"{sample.sample_id}_{c}.jpg" for c in CAMERAS]
+        assert all(Path(item["image"]).is_file() for item in images)
+        assert all((item["min_pixels"], item["max_pixels"]) == (784, 401408) for item in images)
+        text = "".join(item["text"] if item["type"] == "text" else "<image>" for item in items)
+        assert text == build_messages(sample, world["prompt"])[0][0]["content"]
+        assert batch["extra_info"][i]["sample_id"] == sample.sample_id
+        assert batch["extra_info"][i]["gt_tokens"] == answer_text(sample, world["prompt"])
+        assert batch["reward_model"][i]["ground_truth"] == sample.scene.scene_token
+        assert batch["data_source"][i] == "navsim"
+    assert "_nord_source_file" not in batch and batch["dummy_tensor"].shape == (3, 1)
+
+    # The AgentLoopWorker calls the class method (with the data config) in another process.
+    images, videos, audios = asyncio.run(
+        NordDrivingDataset.process_multi_modal_info(batch["raw_prompt"][0], image_patch_size=14, config=rl_data_config())
+    )
+    assert videos is None and audios is None and len(images) == 3
+    for image, camera in zip(images, CAMERAS):
+        assert image.size == (56, 28)
+        assert np.allclose(mean_colour(image), CAMERA_COLOURS[camera], atol=12)
+
+
+def test_pixel_limits_are_applied_and_overridable(world):
+    # min_pixels 6272 upscales 64 x 36: smart_resize(36, 64, 28, min 6272) = 84 x 112
+    override = {"nord.min_pixels": 6272}
+    (message,) = rl_dataset(world, **override)[0]["raw_prompt"]
+    assert all(item["min_pixels"] == 6272 for item in message["content"] if item["type"] == "image")
+    images, _, _ = NordDrivingDataset._process_multi_modal_info([message], 14, rl_data_config(**override))
+    assert [image.size for image in images] == [(112, 84)] * 3
+    # The class method applies the configured limits even to items that carry none.
+    bare = [{"role": "user", "content": [{"type": "image", "image": item["image"]} for item in message["content"] if item["type"] == "image"]}]
+    images, _, _ = NordDrivingDataset._process_multi_modal_info(bare, 14, rl_data_config())
+    assert [image.size for image in images] == [(56, 28)] * 3
+
+
+def _prompt_token_ids(processor, messages) -> list[int]:
+    from qwen_vl_utils import process_vision_info
+
+    text = processor.apply_chat_template(messages, add_generation_prompt=True, tokenize=False)
+    images, _ = process_vision_info(messages, image_patch_size=14)
+    return processor(text=[text], images=images, return_tensors="pt")["input_ids"][0].tolist()
+
+
+def test_prompt_is_identical_in_sft_rl_and_evaluation(world):
+    processor = world["processor"]
+    dataset = rl_dataset(world)
+    sft = NordSFTDataset([str(p) for p in world["paths"]["sft"]], processor.tokenizer, sft_config(pad_mode="no_padding"), processor)
+    generation_prompt = processor.tokenizer.encode("<|im_start|>assistant\n")
+    for i, sample in enumerate(world["samples"]):
+        evaluation = inference_messages(sample, world["prompt"])
+        rl_ids = _prompt_token_ids(processor, dataset[i]["raw_prompt"])
+        eval_ids = _prompt_token_ids(processor, evaluation)
+        item = sft[i]
+        n_prompt = int(torch.nonzero(item["loss_mask"])[0, 0])
+        sft_ids = item["input_ids"][:n_prompt].tolist()
+        assert rl_ids == eval_ids == sft_ids
+        assert sft_ids[-len(generation_prompt) :] == generation_prompt
+        image_pad = processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
+        assert sft_ids.count(image_pad) == 3 * IMAGE_TOKENS_PER_CAMERA
+
+
+@pytest.mark.parametrize("variant", ["sft_abs", "sft_bytes", "sft"])
+def test_multiturn_sft_dataset_reads_our_parquet_and_masks_only_the_answer(world, variant):
+    from verl.utils.dataset.multiturn_sft_dataset import MultiTurnSFTDataset
+
+    processor = world["processor"]
+    # verl's stock class reads absolute paths and bytes; relative paths need NordSFTDataset.
+    cls = NordSFTDataset if variant == "sft" else MultiTurnSFTDataset
+    dataset = cls([str(p) for p in world["paths"][variant]], processor.tokenizer, sft_config(), processor)
+    tokenizer = processor.tokenizer
+    for i, sample in enumerate(world["samples"]):
+        item = dataset[i]
+        mask = item["loss_mask"].bool()
+        answer = answer_text(sample, world["prompt"])
+        assert tokenizer.decode(item["input_ids"][mask]) == answer + "<|im_end|>\n"
+        assert item["position_ids"].shape == (4, 512)
+        assert item["multi_modal_inputs"]["image_grid_thw"].tolist() == [[1, 2, 4]] * 3
+        assert int(item["attention_mask"].sum()) == int(torch.nonzero(mask)[-1, 0]) + 1
+
+
+def test_tiny_qwen2_5_vl_runs_forward_on_a_collated_batch(world):
+    from transformers import Qwen2_5_VLForConditionalGeneration
+    from verl.utils.dataset.rl_dataset import collate_fn
+
+    from nord_verl.model.tiny import tiny_qwen2_5_vl_config
+
+    processor = world["processor"]
+    dataset = NordSFTDataset([str(p) for p in world["paths"]["sft"]], processor.tokenizer, sft_config(max_length=512), processor)
+    batch = collate_fn([dataset[i] for i in range(len(dataset))])
+    mm = list(batch["multi_modal_inputs"])
+    pixel_values = torch.cat([m["pixel_values"] for m in mm])
+    image_grid_thw = torch.cat([m["image_grid_thw"] for m in mm])
+    labels = torch.where(batch["loss_mask"].bool(), batch["input_ids"], torch.full_like(batch["input_ids"], -100))
+    torch.manual_seed(0)
+    model = Qwen2_5_VLForConditionalGeneration(tiny_qwen2_5_vl_config(processor.tokenizer)).eval()
+    with torch.no_grad():
+        out = model(
+            input_ids=batch["input_ids"],
+            attention_mask=batch["attention_mask"],
+            pixel_values=pixel_values,
+            image_grid_thw=image_grid_thw,
+            labels=labels,
+        )
+    assert out.logits.shape[:2] == batch["input_ids"].shape
+    # Random weights: the loss is near ln(vocab) and finite.
+    assert torch.isfinite(out.loss) and abs(out.loss.item() - np.log(model.config.text_config.vocab_size)) < 1.0
+
+
+def test_corrupt_image_is_a_clear_error_naming_the_sample(world, tmp_path):
+    sample = make_sample("broken_cam", write_camera_images(tmp_path / "raw", "broken_cam"))
+    shards = write_rl_parquet([sample], tmp_path / "rl", prompt=world["prompt"], writer=WriterConfig(progress=False)).shards
+    (tmp_path / "raw" / "broken_cam_front.jpg").write_bytes(b"this is not a JPEG")
+    dataset = rl_dataset(world, files=shards)
+    with pytest.raises(DatasetRowError, match=r"sample 'broken_cam'.*images\[1\].*unreadable image"):
+        dataset[0]
+    (tmp_path / "raw" / "broken_cam_front.jpg").unlink()
+    with pytest.raises(DatasetRowError, match=r"sample 'broken_cam'.*images\[1\].*not found"):
+        dataset[0]
+
+
+def test_truncated_image_fails_in_the_agent_loop_path_naming_the_file(world, tmp_path):
+    sample = make_sample("cut_cam", write_camera_images(tmp_path / "raw", "cut_cam"))
+    shards = write_rl_parquet([sample], tmp_path / "rl", prompt=world["prompt"], writer=WriterConfig(progress=False)).shards
+    path = tmp_path / "raw" / "cut_cam_front_right.jpg"
+    data = path.read_bytes()
+    path.write_bytes(data[: data.find(b"\xff\xda") + 14])  # the header survives, the pixels do not
+    row = rl_dataset(world, files=shards)[0]
+    with pytest.raises(ValueError, match=r"cut_cam_front_right\.jpg"):
+        NordDrivingDataset._process_multi_modal_info(row["raw_prompt"], 14, rl_data_config())
+    with pytest.raises(DatasetRowError, match=r"sample 'cut_cam'.*images\[2\]"):
+        rl_dataset(world, files=shards, **{"nord.image_check": "decode"})[0]
+
+
+def test_missing_reward_reference_is_a_clear_error_naming_the_sample(world, tmp_path):
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    table = pq.read_table(world["paths"]["rl"][0])
+    rows = table.to_pylist()
+    rows[1]["extra_info"]["scene_store"] = None
+    path = tmp_path / "rl" / "val-00000.parquet"
+    path.parent.mkdir()
+    pq.write_table(pa.Table.from_pylist(rows), path)
+    # the images are referenced relative to the original directory
+    for camera_dir in ("raw",):
+        (tmp_path / camera_dir).symlink_to(world["root"] / camera_dir)
+    dataset = rl_dataset(world, files=[path])
+    dataset[0]
+    with pytest.raises(DatasetRowError, match=r"sample 'nav_straight'.*extra_info.*scene_store / scene_path"):
+        dataset[1]
+    assert len(rl_dataset(world, files=[path], **{"nord.require_reward_reference": False})[1]["raw_prompt"]) == 1
+
+
+def test_missing_column_names_the_file(world, tmp_path):
+    import pyarrow.parquet as pq
+
+    path = tmp_path / "no_images.parquet"
+    pq.write_table(pq.read_table(world["paths"]["rl"][0]).drop(["images"]), path)
+    with pytest.raises(DatasetRowError, match=r"no_images\.parquet: missing column\(s\) \['images'\]"):
+        rl_dataset(world, files=[path])
