@@ -260,6 +260,11 @@ def test_steering_is_clipped_and_wheel_base_comes_from_the_bicycle_config():
     np.testing.assert_allclose(states[1:, StateIndex.ANGULAR_VELOCITY], yaw_rate, rtol=1e-12)
 
 
+def test_empty_batch_gives_empty_states():
+    initial = initial_state_from_ego(_ego(vx=3.0))
+    assert simulate_batch(initial, np.zeros((0, 8, 3)), 0).shape == (0, 41, 11)
+
+
 def test_angle_wraps_follow_the_official_conventions():
     assert principal_value(math.pi) == pytest.approx(-math.pi)
     assert normalize_angle(math.pi) == pytest.approx(math.pi)

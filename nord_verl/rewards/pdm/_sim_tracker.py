@@ -70,7 +70,7 @@ def fit_velocity_profile(poses: np.ndarray, lqr: LQRConfig) -> np.ndarray:
     dt = lqr.discretization_time
     batch, num_poses, _ = poses.shape
     num_displacements = num_poses - 1  # M
-    displacements = np.diff(poses[..., :2], axis=1).reshape(batch, -1)  # [G, 2M]: dx0, dy0, dx1, ...
+    displacements = np.diff(poses[..., :2], axis=1).reshape(batch, 2 * num_displacements)  # [G, 2M]: dx0, dy0, dx1, ...
 
     headings = poses[:, :-1, StateIndex.HEADING]  # [G, M]
     direction = np.empty((batch, 2 * num_displacements))
@@ -124,9 +124,9 @@ class BatchLQRTracker:
         self._curvature_window = np.ascontiguousarray(curvature[:, window].transpose(1, 0, 2))  # [S, G, N]
 
         self._reference_xy = np.ascontiguousarray(reference[..., :2].transpose(1, 2, 0))  # [T, 2, G]
-        reference_heading = np.ascontiguousarray(reference[..., 2].T)  # [T, G]
-        self._reference_heading = reference_heading
-        self._reference_sin, self._reference_cos = np.sin(reference_heading), np.cos(reference_heading)
+        self._reference_heading = np.ascontiguousarray(reference[..., 2].T)  # [T, G]
+        self._reference_sin = np.sin(self._reference_heading)
+        self._reference_cos = np.cos(self._reference_heading)
 
         dt = lqr.discretization_time
         # Steering entry of the composed input vector before step k is k dt (sum of k inputs dt).

@@ -148,6 +148,8 @@ def simulate_reference(
         raise ValueError(f"reference: expected shape [G, {num_states}, >=3], got {reference.shape}")
     _check_finite(reference[..., :3], "reference")
     reference = np.ascontiguousarray(reference[..., :3])
+    if len(reference) == 0:
+        return np.empty((0, num_states, NUM_STATE_COLUMNS), dtype=np.float64)
 
     tracker = BatchLQRTracker(reference, lqr)
     columns = np.empty((num_states, NUM_STATE_COLUMNS, len(reference)), dtype=np.float64)  # [T, 11, G]
