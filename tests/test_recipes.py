@@ -9,6 +9,7 @@ the recorded overrides are composed too, so a stale key in a script fails here.
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -163,18 +164,25 @@ def test_script_syntax_and_style(script: Path) -> None:
 
 
 def record_launch(script: Path, tmp_path: Path, env: dict[str, str]) -> list[str]:
-    """Run ``script`` with stub python3 / torchrun that write their argv, one per line."""
+    """Run ``script`` with stub ``torchrun`` and ``python3 -m verl...`` that write their argv, one per line.
+
+    Any other ``python3`` call (the shard-list helper) runs the real interpreter.
+    """
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
-    record = tmp_path / "argv.txt"
+    record = shlex.quote(str(tmp_path / "argv.txt"))
+    (bin_dir / "torchrun").write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$@" > {record}\n')
+    (bin_dir / "python3").write_text(
+        "#!/usr/bin/env bash\n"
+        f'if [[ "$1" == -m && "$2" == verl.* ]]; then printf "%s\\n" "$@" > {record}; exit 0; fi\n'
+        f'exec {shlex.quote(sys.executable)} "$@"\n'
+    )
     for name in ("python3", "torchrun"):
-        stub = bin_dir / name
-        stub.write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$@" > {shlex.quote(str(record))}\n')
-        stub.chmod(0o755)
+        (bin_dir / name).chmod(0o755)
     run_env = {**os.environ, **env, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "HOME": str(tmp_path)}
     subprocess.run(["bash", str(script), "trainer.project_name=from_cli"], check=True, env=run_env,
                    capture_output=True)
-    return record.read_text().splitlines()
+    return (tmp_path / "argv.txt").read_text().splitlines()
 
 
 def split_hydra_argv(argv: list[str]) -> tuple[Path, str, list[str]]:
@@ -184,10 +192,23 @@ def split_hydra_argv(argv: list[str]) -> tuple[Path, str, list[str]]:
     return config_path, config_name, overrides
 
 
+def fake_data(tmp_path: Path, benchmark: str, names: tuple[str, str]) -> Path:
+    """``~/data/nord/<benchmark>`` with ``names[0]`` as two shards + manifest, ``names[1]`` as one file."""
+    data = tmp_path / "data" / "nord" / benchmark
+    data.mkdir(parents=True)
+    shards = [f"{names[0]}-{i:05d}.parquet" for i in range(2)]
+    for shard in shards:
+        (data / shard).touch()
+    (data / f"{names[0]}.shards.json").write_text(json.dumps({"shards": shards}))
+    (data / f"{names[1]}.parquet").touch()
+    return data
+
+
 @pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
 @pytest.mark.parametrize("algo", ["dr_grpo", "grpo"])
 def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) -> None:
     paper = BENCHMARKS[benchmark]
+    data = fake_data(tmp_path, benchmark, ("rl_train", "rl_val"))
     argv = record_launch(RECIPES / benchmark / paper["script"], tmp_path, {"ALGO": algo})
     assert argv[:2] == ["-m", "verl.trainer.main_ppo"]
     config_path, config_name, overrides = split_hydra_argv(argv)
@@ -197,18 +218,28 @@ def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) 
     validate_like_main_ppo(cfg)
     assert cfg.algorithm.adv_estimator == algo
     assert cfg.actor_rollout_ref.model.path == f"{tmp_path}/models/nord_{benchmark}_sft"
-    assert cfg.data.train_files == f"{tmp_path}/data/nord/{benchmark}/rl_train.parquet"
+    assert list(cfg.data.train_files) == [str(data / f"rl_train-{i:05d}.parquet") for i in range(2)]
+    assert list(cfg.data.val_files) == [str(data / "rl_val.parquet")]
     assert cfg.actor_rollout_ref.actor.optim.lr == pytest.approx(paper["lr"])
     assert cfg.trainer.total_training_steps == paper["steps"]
+    assert cfg.reward.reward_kwargs.codebook_vocab_size == 2048 and cfg.reward.reward_kwargs.codebook_path is None
+
+
+def test_rl_script_without_data_names_the_missing_manifest(tmp_path: Path) -> None:
+    with pytest.raises(subprocess.CalledProcessError) as failure:
+        record_launch(RECIPES / "navsim" / "run_nord_navsim.sh", tmp_path, {})
+    assert b"rl_train.shards.json" in failure.value.stderr
 
 
 def test_rl_script_rejects_unknown_algo(tmp_path: Path) -> None:
+    fake_data(tmp_path, "navsim", ("rl_train", "rl_val"))
     with pytest.raises(subprocess.CalledProcessError):
         record_launch(RECIPES / "navsim" / "run_nord_navsim.sh", tmp_path, {"ALGO": "ppo"})
 
 
 @pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
 def test_sft_script_overrides_compose(benchmark: str, tmp_path: Path) -> None:
+    data = fake_data(tmp_path, benchmark, ("sft_train", "sft_val"))
     argv = record_launch(RECIPES / benchmark / "sft.sh", tmp_path, {"NGPUS_PER_NODE": "2"})
     assert "--nproc-per-node=2" in argv
     assert argv[argv.index("-m") + 1] == "verl.trainer.sft_trainer"
@@ -218,7 +249,7 @@ def test_sft_script_overrides_compose(benchmark: str, tmp_path: Path) -> None:
     assert config_path == RECIPES / benchmark
     assert cfg.trainer.n_gpus_per_node == 2
     assert cfg.model.path == f"{tmp_path}/models/nord_qwen2_5_vl_3b_traj2048"
-    assert cfg.data.train_files == f"{tmp_path}/data/nord/{benchmark}/sft_train.parquet"
+    assert list(cfg.data.train_files) == [str(data / f"sft_train-{i:05d}.parquet") for i in range(2)]
 
 
 def test_main_ppo_entry_point_resolves_recipe() -> None:
@@ -231,3 +262,7 @@ def test_main_ppo_entry_point_resolves_recipe() -> None:
     assert "adv_estimator: grpo" in out
     assert "loss_mode: asym_clip" in out
     assert "experiment_name: nord_navsim_grpo" in out
+
+
+def test_shared_helpers_parse() -> None:
+    subprocess.run(["bash", "-n", str(RECIPES / "common.sh")], check=True)

@@ -9,12 +9,15 @@
 set -xeuo pipefail
 
 RECIPE_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+# shellcheck source=../common.sh
+source "$RECIPE_DIR/../common.sh"
 
 ############################ user-adjustable ############################
 ALGO=${ALGO:-dr_grpo}                                   # dr_grpo | grpo
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_navsim_sft}  # merged SFT checkpoint (HF format)
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/navsim}            # output of `nord-verl convert-navsim`
-SCENE_STORE=${SCENE_STORE:-$DATA_DIR/scenes}            # NAVSIM scenes for the PDM reward
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" rl_train)}  # Hydra list, e.g. "['/d/a.parquet']"
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" rl_val)}
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/navsim_${ALGO}}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}
@@ -27,6 +30,8 @@ MAX_PROMPT_LENGTH=${MAX_PROMPT_LENGTH:-2048}
 MAX_RESPONSE_LENGTH=${MAX_RESPONSE_LENGTH:-16}
 ROLLOUT_TP=${ROLLOUT_TP:-1}
 GPU_MEMORY_UTILIZATION=${GPU_MEMORY_UTILIZATION:-0.5}
+TRAJ_VOCAB=${TRAJ_VOCAB:-2048}                           # TRAJ tokens of the checkpoint (512: ablation)
+CODEBOOK=${CODEBOOK:-null}                              # codebook file; null = shipped one of TRAJ_VOCAB
 REWARD_WORKERS=${REWARD_WORKERS:-16}
 INFER_BACKEND=${INFER_BACKEND:-vllm}
 #########################################################################
@@ -37,8 +42,8 @@ case "$ALGO" in
 esac
 
 DATA=(
-  data.train_files="$DATA_DIR/rl_train.parquet"
-  data.val_files="$DATA_DIR/rl_val.parquet"
+  data.train_files="$TRAIN_FILES"
+  data.val_files="$VAL_FILES"
   data.train_batch_size="$TRAIN_BATCH_SIZE"
   data.max_prompt_length="$MAX_PROMPT_LENGTH"
   data.max_response_length="$MAX_RESPONSE_LENGTH"
@@ -66,7 +71,8 @@ ROLLOUT=(
 
 REWARD=(
   reward.num_workers="$REWARD_WORKERS"
-  +reward.custom_reward_function.reward_kwargs.scene_store="$SCENE_STORE"
+  reward.reward_kwargs.codebook_vocab_size="$TRAJ_VOCAB"
+  reward.reward_kwargs.codebook_path="$CODEBOOK"
 )
 
 TRAINER=(

@@ -8,10 +8,14 @@
 set -xeuo pipefail
 
 RECIPE_DIR=$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)
+# shellcheck source=../common.sh
+source "$RECIPE_DIR/../common.sh"
 
 ############################ user-adjustable ############################
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_qwen2_5_vl_3b_traj2048}  # from `nord-verl prepare-checkpoint`
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/navsim}                        # from `nord-verl convert-navsim`
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" sft_train)}  # Hydra list, e.g. "['/d/a.parquet']"
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" sft_val)}
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/navsim_sft}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}
@@ -25,8 +29,8 @@ NODE_RANK=${NODE_RANK:-0}
 #########################################################################
 
 DATA=(
-  data.train_files="$DATA_DIR/sft_train.parquet"
-  data.val_files="$DATA_DIR/sft_val.parquet"
+  data.train_files="$TRAIN_FILES"
+  data.val_files="$VAL_FILES"
   data.train_batch_size="$TRAIN_BATCH_SIZE"
   data.micro_batch_size_per_gpu="$MICRO_BATCH_SIZE"
 )

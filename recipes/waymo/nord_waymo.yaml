@@ -220,13 +220,21 @@ reward:
     # nord_verl's trajectory-token reward manager (registered on `import verl`).
     name: nord_traj
 
-  # Scoring function the manager calls.
+  # compute_score of the NoRD reward (for `naive`; nord_traj computes the same reward from token ids).
   custom_reward_function:
-    # NoRD reward r = (r_f + r_l + normalised RFS) / 1.5 for WaymoE2E.
-    path: pkg://nord_verl.rewards.waymo_reward
+    # r = (r_f + r_l + normalised RFS) / 1.5 for data_source waymo_e2e; rater labels come in ground_truth.
+    path: pkg://nord_verl.rewards.nord_reward
 
     # Function name in that module.
     name: compute_score
+
+  # Arguments of the nord_traj manager and the driving scorer.
+  reward_kwargs:
+    # Codebook the TRAJ ids index; null = the shipped codebook of codebook_vocab_size.
+    codebook_path: null
+
+    # Number of TRAJ tokens of the checkpoint (2048; 512 for the vocabulary ablation).
+    codebook_vocab_size: 2048
 
 # Run length, logging, checkpoints and dumps.
 trainer:
