@@ -1,0 +1,187 @@
+"""PDM scorer against the official NAVSIM v1.1 numbers in shared/data/pdm_public (275 cases, 32 scenes)."""
+
+from __future__ import annotations
+
+import json
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from nord_verl.rewards.pdm import (
+    PDMResult,
+    evaluate_proposals,
+    pdm_score,
+    pdm_score_batch,
+    reference_states,
+    score_states,
+    simulate,
+)
+from nord_verl.rewards.pdm.geometry import EgoAreaIndex
+from nord_verl.rewards.pdm.metrics import CollisionType
+from nord_verl.rewards.pdm.scorer import reference_metrics
+from nord_verl.scenes import Scene
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pdm_public"
+pytestmark = pytest.mark.skipif(not (DATA / "cases.jsonl").exists(), reason="reference data not available")
+
+DISCRETE = {"nc": "no_at_fault_collisions", "dac": "drivable_area_compliance", "ddc": "driving_direction_compliance",
+            "ttc": "time_to_collision_within_bound", "comfort": "comfort"}
+CONTINUOUS = {"ep": "ego_progress", "score": "score"}
+AREA_FLAGS = {"multiple_lanes": EgoAreaIndex.MULTIPLE_LANES, "non_drivable_area": EgoAreaIndex.NON_DRIVABLE_AREA,
+              "oncoming_traffic": EgoAreaIndex.ONCOMING_TRAFFIC}
+
+
+@lru_cache(maxsize=1)
+def cases() -> tuple[dict, ...]:
+    with (DATA / "cases.jsonl").open() as f:
+        return tuple(json.loads(line) for line in f)
+
+
+@lru_cache(maxsize=1)
+def official_reference_states() -> dict[str, np.ndarray]:
+    with (DATA / "pdm_closed_sim.jsonl").open() as f:
+        return {r["token"]: np.array(r["sim_states"]) for r in map(json.loads, f)}
+
+
+@lru_cache(maxsize=None)
+def scene(token: str) -> Scene:
+    return Scene.from_json(DATA / "scenes" / f"{token}.json")
+
+
+def by_scene() -> dict[str, list[dict]]:
+    groups: dict[str, list[dict]] = {}
+    for case in cases():
+        groups.setdefault(case["token"], []).append(case)
+    return groups
+
+
+def assert_matches_official(result: PDMResult, case: dict) -> None:
+    where = f"{case['token']}#{case['candidate']} ({case['label']})"
+    for name, key in DISCRETE.items():
+        assert getattr(result, name) == case[key], f"{where}: {name}"
+    for name, key in CONTINUOUS.items():
+        assert getattr(result, name) == pytest.approx(case[key], abs=1e-6), f"{where}: {name}"
+
+
+def test_sub_scores_on_official_simulated_states():
+    """Scorer alone: the official simulated states in, the official sub-scores out."""
+    for case in cases():
+        states = np.array(case["sim_states"])[None]
+        reference = official_reference_states()[case["token"]]
+        assert_matches_official(score_states(scene(case["token"]), states, reference=reference)[0], case)
+
+
+def test_internals_on_official_simulated_states():
+    for case in cases():
+        where = f"{case['token']}#{case['candidate']}"
+        internals = case["internals"]
+        metrics = evaluate_proposals(scene(case["token"]), np.array(case["sim_states"])[None])
+        for flag, index in AREA_FLAGS.items():
+            got = "".join("1" if v else "0" for v in metrics.ego_areas[0, :, index])
+            assert got == internals[flag], f"{where}: {flag}"
+        for key, got in (("first_at_fault_collision_step", metrics.first_collision_step[0]),
+                         ("first_ttc_violation_step", metrics.first_ttc_violation_step[0])):
+            assert (None if got < 0 else int(got)) == internals[key], f"{where}: {key}"
+        assert metrics.progress_raw[0] == pytest.approx(internals["progress_raw"][1], abs=1e-6), where
+        contacts = metrics.contacts
+        got_contacts = sorted(
+            (int(t), scene(case["token"]).object_tokens[n], CollisionType(c).name)
+            for t, n, c in zip(contacts.step, contacts.object_index, contacts.collision_type)
+        )
+        official = sorted((t, token, kind) for first, last, token, kind in internals["collisions"] for t in range(first, last + 1))
+        assert got_contacts == official, f"{where}: classified contacts"
+
+
+def test_reference_sub_scores_match_the_official_reference_row():
+    for token, group in by_scene().items():
+        metrics = evaluate_proposals(scene(token), official_reference_states()[token][None])
+        official = group[0]["internals"]["pdm_closed"]
+        for name in ("nc", "dac", "ddc", "ttc", "comfort"):
+            assert getattr(metrics, name)[0] == official[name], f"{token}: reference {name}"
+        assert metrics.progress_raw[0] == pytest.approx(group[0]["internals"]["progress_raw"][0], abs=1e-6)
+
+
+def test_end_to_end_pdm_score_matches_official():
+    """Our simulation + scorer: every case equal on the discrete metrics, EP and score within 1e-6."""
+    for case in cases():
+        assert_matches_official(pdm_score(scene(case["token"]), np.array(case["poses"])), case)
+
+
+def test_simulated_states_match_official():
+    worst = 0.0
+    for case in cases()[::5]:
+        states = simulate(scene(case["token"]), np.array(case["poses"]))
+        assert states.shape == (41, 11)
+        worst = max(worst, float(np.abs(states - np.array(case["sim_states"])).max()))
+    assert worst < 1e-8
+    for token, official in official_reference_states().items():
+        np.testing.assert_allclose(reference_states(scene(token)), official, rtol=0, atol=1e-8)
+
+
+def test_batch_equals_per_candidate_calls():
+    """A rollout group in one call gives exactly the per-candidate numbers (EP paired with the reference only)."""
+    for token, group in list(by_scene().items())[:12]:
+        poses = np.stack([np.array(c["poses"]) for c in group])
+        batch = pdm_score_batch(scene(token), poses)
+        singles = [pdm_score(scene(token), p) for p in poses]
+        assert batch == singles, token
+        reordered = pdm_score_batch(scene(token), poses[::-1])
+        assert reordered[::-1] == singles, token
+
+
+def test_batch_with_duplicates_and_group_of_eight():
+    token, group = next(iter(by_scene().items()))
+    poses = np.stack([np.array(c["poses"]) for c in group] * 2)[:8]
+    results = pdm_score_batch(scene(token), poses)
+    assert len(results) == 8
+    for result, case in zip(results, (group * 2)[:8]):
+        assert_matches_official(result, case)
+
+
+def test_reference_is_cached_per_scene():
+    s = scene(cases()[0]["token"])
+    assert reference_metrics(s) is reference_metrics(s)
+
+
+@pytest.mark.parametrize(
+    "poses, message",
+    [
+        (np.full((8, 3), np.nan), "non-finite value nan at index \\[0, 0\\]"),
+        (np.vstack([np.zeros((7, 3)), [[1.0, np.inf, 0.0]]]), "non-finite value inf at index \\[7, 1\\]"),
+        (np.zeros((6, 3)), "expected shape \\[8, 3\\].*got \\[6, 3\\]"),
+        (np.zeros((8, 2)), "expected shape \\[8, 3\\].*got \\[8, 2\\]"),
+        ([["a", "b", "c"]] * 8, "expected numbers"),
+    ],
+)
+def test_malformed_trajectory_raises_clear_error(poses, message):
+    s = scene(cases()[0]["token"])
+    with pytest.raises(ValueError, match=f"scene {s.token}: trajectory: {message}"):
+        pdm_score(s, poses)
+    with pytest.raises(ValueError, match=f"scene {s.token}: trajectory: {message}"):
+        simulate(s, poses)
+
+
+@pytest.mark.parametrize(
+    "poses, message",
+    [
+        (np.zeros((8, 3)), "expected shape \\[G, 8, 3\\].*got \\[8, 3\\]"),
+        (np.zeros((0, 8, 3)), "empty batch"),
+        (np.concatenate([np.zeros((2, 8, 3)), np.full((1, 8, 3), -np.inf)]), "non-finite value -inf at index \\[2, 0, 0\\]"),
+    ],
+)
+def test_malformed_batch_raises_clear_error(poses, message):
+    s = scene(cases()[0]["token"])
+    with pytest.raises(ValueError, match=f"scene {s.token}: trajectories: {message}"):
+        pdm_score_batch(s, poses)
+
+
+def test_malformed_states_raise_clear_error():
+    s = scene(cases()[0]["token"])
+    with pytest.raises(ValueError, match="states: expected shape"):
+        score_states(s, np.zeros((1, 40, 11)))
+    states = np.array(cases()[0]["sim_states"])[None].copy()
+    states[0, 3, 5] = np.nan
+    with pytest.raises(ValueError, match="states: non-finite value at index \\[0, 3, 5\\]"):
+        score_states(s, states)
