@@ -123,7 +123,7 @@ def _scan(
                 return
             location = RecordLocation(str(path), offset, length)
             offset += HEADER_BYTES + length + FOOTER_BYTES
-            if not (read_payload or verify):
+            if not read_payload:
                 f.seek(offset)
                 stats.records += 1
                 yield location, None
@@ -138,7 +138,7 @@ def _scan(
                 stats.problems.append(str(error))
                 continue
             stats.records += 1
-            yield location, payload if read_payload else None
+            yield location, payload
 
 
 def iter_records(
@@ -171,14 +171,16 @@ def iter_records_with_location(
 def index_records(
     path: str | os.PathLike,
     *,
-    verify: bool = False,
+    verify: bool = True,
     skip_corrupt: bool = False,
     stats: TFRecordStats | None = None,
 ) -> list[RecordLocation]:
-    """Locations of every record. Without ``verify`` only the headers are read (fast)."""
-    return [
-        loc for loc, _ in _scan(path, read_payload=False, verify=verify, skip_corrupt=skip_corrupt, stats=stats)
-    ]
+    """Locations of every record, reading only the 12-byte headers (fast on multi-GB shards).
+
+    ``verify`` checks the length CRCs; payload CRCs are checked when :func:`read_record` reads
+    a payload.
+    """
+    return [loc for loc, _ in _scan(path, read_payload=False, verify=verify, skip_corrupt=skip_corrupt, stats=stats)]
 
 
 def read_record(location: RecordLocation, *, verify: bool = True) -> bytes:

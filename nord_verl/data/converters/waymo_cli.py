@@ -1,0 +1,269 @@
+"""`nord-verl convert-waymo`: WOD-E2E TFRecords -> JPEGs, driving samples, SFT / RL parquet.
+
+Output, per split (``training``, ``val``, ``test`` or the name given by ``--split``)::
+
+    OUT/<split>/images/<sequence_id>/<frame>_{front_left,front,front_right}.jpg   as stored
+    OUT/<split>/parts/<tfrecord>@<offset>.jsonl   samples of one chunk of records (resume unit)
+    OUT/<split>/samples.jsonl                     all samples (DrivingSample.to_dict per line)
+    OUT/<split>/sft-*.parquet                     frames with a logged future (SFT rows)
+    OUT/<split>/rl-*.parquet                      frames with rater feedback (RL rows, RFS reward)
+    OUT/<split>/eval-*.parquet                    test split: RL-format rows without labels
+    OUT/<split>/report.json                       counts: frames, samples, skipped by reason
+
+Conversion is parallel over chunks of records (``--workers``) and resumable: finished chunks
+are skipped when the command is run again with the same settings.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import glob
+import json
+import multiprocessing
+import os
+import re
+import sys
+from collections import Counter
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from nord_verl.data.converters.tfrecord import TFRecordError, TFRecordStats, index_records
+from nord_verl.data.converters.waymo import ChunkTask, convert_chunk
+
+SPLIT_PREFIXES = {"training": "training", "train": "training", "val": "val", "validation": "val", "test": "test"}
+SHARD_PATTERN = re.compile(r"\.tfrecord(-\d{5}-of-\d{5})?$")
+SETTINGS_FILE = "convert_settings.json"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--tfrecords", nargs="+", required=True, metavar="FILE",
+        help="WOD-E2E TFRecord files (official shards '*.tfrecord-00000-of-00263' or plain '*.tfrecord'), "
+        "folders holding them, or quoted glob patterns",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder; one sub-folder per split")
+    parser.add_argument(
+        "--split", default="auto",
+        help="split name for all inputs, or 'auto' (default): from the shard name prefix training_ / val_ / test_",
+    )
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="worker processes (default: CPUs - 1)")
+    parser.add_argument("--chunk-size", type=int, default=64, help="records per work unit / resume unit (default 64)")
+    parser.add_argument(
+        "--keep-fraction", type=float, default=1.0,
+        help="keep this share of frames without rater labels, chosen by a hash of the frame name "
+        "(stable across runs; rated frames are always kept). NoRD trains SFT on 0.2 of the frames. Default 1.0",
+    )
+    parser.add_argument(
+        "--min-past-poses", type=int, default=6,
+        help="skip frames with fewer 2 Hz past poses (the WaymoE2E prompt needs 6 = 3 s; default 6)",
+    )
+    parser.add_argument(
+        "--scenario-clusters", type=Path, default=None,
+        help="val_sequence_name_to_scenario_cluster.json: {sequence_id: {'scenario_cluster': name}} or {sequence_id: name}",
+    )
+    parser.add_argument(
+        "--skip-corrupt", action="store_true",
+        help="skip records with a CRC mismatch or undecodable payload, and a truncated file tail, counting them "
+        "in report.json (default: stop with an error naming file and offset)",
+    )
+    parser.add_argument("--no-verify", action="store_true", help="do not check the CRC-32C of records (faster, unsafe)")
+    parser.add_argument("--no-parquet", action="store_true", help="only extract images and samples.jsonl")
+    parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
+    parser.add_argument(
+        "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
+        help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
+    )
+    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
+    parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def expand_inputs(patterns: list[str]) -> list[Path]:
+    """Files from paths, folders (their TFRecord files) and glob patterns, sorted, without duplicates."""
+    files: list[Path] = []
+    for pattern in patterns:
+        path = Path(pattern)
+        if path.is_dir():
+            found = sorted(p for p in path.iterdir() if p.is_file() and SHARD_PATTERN.search(p.name))
+        elif path.is_file():
+            found = [path]
+        else:
+            found = sorted(Path(p) for p in glob.glob(pattern) if Path(p).is_file())
+        if not found:
+            raise FileNotFoundError(f"--tfrecords {pattern}: no TFRecord file found")
+        files.extend(found)
+    unique = list(dict.fromkeys(p.resolve() for p in files))
+    return unique
+
+
+def split_of(path: Path, split: str) -> str:
+    if split != "auto":
+        return split
+    prefix = re.split(r"[_.\-]", path.name, maxsplit=1)[0].lower()
+    if prefix not in SPLIT_PREFIXES:
+        raise ValueError(f"{path}: cannot tell the split from the name (expected training_/val_/test_...); pass --split NAME")
+    return SPLIT_PREFIXES[prefix]
+
+
+def load_clusters(path: Path | None) -> dict[str, str] | None:
+    if path is None:
+        return None
+    raw = json.loads(path.read_text())
+    if not isinstance(raw, dict):
+        raise ValueError(f"{path}: expected a JSON object keyed by sequence id, got {type(raw).__name__}")
+    clusters = {}
+    for sequence_id, value in raw.items():
+        if isinstance(value, dict):
+            if "scenario_cluster" not in value:
+                raise ValueError(f"{path}: entry {sequence_id!r} has no 'scenario_cluster' key")
+            value = value["scenario_cluster"]
+        if not isinstance(value, str):
+            raise ValueError(f"{path}: entry {sequence_id!r}: cluster must be a string, got {value!r}")
+        clusters[sequence_id] = value
+    return clusters
+
+
+def _check_settings(split_dir: Path, settings: dict) -> None:
+    path = split_dir / SETTINGS_FILE
+    if path.is_file():
+        previous = json.loads(path.read_text())
+        if previous != settings:
+            raise ValueError(
+                f"{path}: an earlier run used other settings {previous}; this run uses {settings}. "
+                "Use a new --out folder or delete the old one."
+            )
+    split_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
+
+
+@contextlib.contextmanager
+def _pool(workers: int, tasks: int):
+    """A process pool, or None (work in this process) for one worker or one task."""
+    if workers <= 1 or tasks <= 1:
+        yield None
+        return
+    with multiprocessing.get_context("fork").Pool(min(workers, tasks)) as pool:
+        yield pool
+
+
+def convert(args: argparse.Namespace) -> dict[str, dict]:
+    """Run the conversion; returns the report per split."""
+    files = expand_inputs(args.tfrecords)
+    clusters = load_clusters(args.scenario_clusters)
+    progress = not args.no_progress
+    by_split: dict[str, list[Path]] = {}
+    for path in files:
+        by_split.setdefault(split_of(path, args.split), []).append(path)
+
+    reports: dict[str, dict] = {}
+    for split, split_files in by_split.items():
+        split_dir = args.out / split
+        settings = {
+            "keep_fraction": args.keep_fraction,
+            "min_past_poses": args.min_past_poses,
+            "chunk_size": args.chunk_size,
+            "scenario_clusters": str(args.scenario_clusters) if args.scenario_clusters else None,
+        }
+        _check_settings(split_dir, settings)
+        stats = TFRecordStats()
+        tasks: list[ChunkTask] = []
+        for path in tqdm(split_files, desc=f"index {split}", unit="file", disable=not progress):
+            locations = index_records(path, verify=not args.no_verify, skip_corrupt=args.skip_corrupt, stats=stats)
+            for start in range(0, len(locations), args.chunk_size):
+                chunk = locations[start : start + args.chunk_size]
+                tasks.append(
+                    ChunkTask(
+                        path=str(path),
+                        locations=tuple((loc.offset, loc.length) for loc in chunk),
+                        split_dir=str(split_dir),
+                        part_path=str(split_dir / "parts" / f"{path.name}@{chunk[0].offset:012d}.jsonl"),
+                        keep_fraction=args.keep_fraction,
+                        min_past_poses=args.min_past_poses,
+                        skip_corrupt=args.skip_corrupt,
+                        verify=not args.no_verify,
+                        scenario_clusters=clusters,
+                    )
+                )
+        todo = [t for t in tasks if not Path(t.part_path).is_file()]
+        counts: Counter = Counter()
+        problems: list[str] = list(stats.problems)
+        frames = samples = with_raters = 0
+        bar = tqdm(total=sum(len(t.locations) for t in todo), desc=f"convert {split}", unit="frame", disable=not progress)
+        with _pool(args.workers, len(todo)) as pool:
+            for result in pool.imap_unordered(convert_chunk, todo) if pool else map(convert_chunk, todo):
+                frames += result.frames
+                samples += result.samples
+                with_raters += result.with_raters
+                counts.update(result.counts)
+                problems.extend(result.problems)
+                bar.update(result.frames + result.counts["corrupt_record"])
+                bar.set_postfix(samples=samples)
+        bar.close()
+
+        sample_lines = []
+        for task in tasks:
+            sample_lines.extend(Path(task.part_path).read_text().splitlines())
+        (split_dir / "samples.jsonl").write_text("".join(line + "\n" for line in sample_lines))
+        report = {
+            "split": split,
+            "files": [str(p) for p in split_files],
+            "records": stats.records,
+            "chunks": len(tasks),
+            "chunks_converted_now": len(todo),
+            "frames_converted_now": frames,
+            "samples": len(sample_lines),
+            "samples_with_raters_converted_now": with_raters,
+            "skipped": {**dict(counts), "corrupt_record": counts["corrupt_record"] + stats.corrupt, "truncated_file": stats.truncated},
+            "problems": problems[:50],
+        }
+        if not args.no_parquet and sample_lines:
+            report["parquet"] = write_parquet(split, split_dir, sample_lines, args)
+        (split_dir / "report.json").write_text(json.dumps(report, indent=1))
+        reports[split] = report
+    return reports
+
+
+def write_parquet(split: str, split_dir: Path, sample_lines: list[str], args: argparse.Namespace) -> dict[str, int]:
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
+    from nord_verl.data.prompt import PromptConfig
+    from nord_verl.data.sample import DrivingSample
+
+    samples = [DrivingSample.from_dict(json.loads(line)) for line in sample_lines]
+    prompt = PromptConfig(vocab_size=args.vocab_size, codebook_path=str(args.codebook) if args.codebook else None)
+    writer = WriterConfig(
+        shard_size=args.shard_size, image_mode=args.image_mode, image_root=str(split_dir), progress=not args.no_progress
+    )
+    written = {}
+    with_future = [s for s in samples if s.future_poses is not None]
+    with_raters = [s for s in samples if s.scene is not None]
+    if with_future:
+        written["sft"] = write_sft_parquet(with_future, split_dir, name="sft", prompt=prompt, writer=writer).rows
+    if with_raters:
+        written["rl"] = write_rl_parquet(with_raters, split_dir, name="rl", split=split, prompt=prompt, writer=writer).rows
+    if not with_future and not with_raters:
+        written["eval"] = write_rl_parquet(
+            samples, split_dir, name="eval", split=split, prompt=prompt, writer=writer, require_scene=False
+        ).rows
+    return written
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        reports = convert(args)
+    except (TFRecordError, FileNotFoundError, ValueError) as e:
+        print(f"convert-waymo: error: {e}", file=sys.stderr)
+        return 1
+    for split, report in reports.items():
+        skipped = {k: v for k, v in report["skipped"].items() if v}
+        print(
+            f"{split}: {report['records']} records, {report['samples']} samples"
+            f"{', skipped ' + json.dumps(skipped) if skipped else ''}"
+            f"{', parquet rows ' + json.dumps(report['parquet']) if 'parquet' in report else ''}"
+            f" -> {args.out / split}"
+        )
+    return 0
+
+
+__all__ = ["add_arguments", "convert", "expand_inputs", "main", "split_of"]
