@@ -22,8 +22,11 @@ Every validation error names the sample id and the field.
 from __future__ import annotations
 
 import base64
+import json
 import math
-from collections.abc import Mapping, Sequence
+import os
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Union
 
@@ -295,6 +298,38 @@ def _scene_from_json(sample_id: str, benchmark: str, value: Any) -> SceneRef:
     return WaymoRaterRef(value["rater_trajs"], value["rater_scores"], value["init_speed"])
 
 
+def write_samples_jsonl(samples: Iterable[DrivingSample], path: str | os.PathLike) -> int:
+    """Write one :meth:`DrivingSample.to_dict` JSON object per line, atomically; returns the count."""
+    path = os.fspath(path)
+    directory = os.path.dirname(os.path.abspath(path))
+    os.makedirs(directory, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
+    count = 0
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as handle:
+            for sample in samples:
+                handle.write(json.dumps(sample.to_dict(), separators=(",", ":")) + "\n")
+                count += 1
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return count
+
+
+def iter_samples_jsonl(path: str | os.PathLike) -> Iterator[DrivingSample]:
+    """Samples of a JSONL file written by :func:`write_samples_jsonl`; errors name file and line."""
+    with open(path, encoding="utf-8") as handle:
+        for line_number, line in enumerate(handle, start=1):
+            if not line.strip():
+                continue
+            try:
+                yield DrivingSample.from_dict(json.loads(line))
+            except (ValueError, TypeError) as error:
+                raise ValueError(f"{os.fspath(path)}:{line_number}: {error}") from error
+
+
 __all__ = [
     "BENCHMARKS",
     "CAMERAS",
@@ -307,4 +342,6 @@ __all__ = [
     "WaymoRaterRef",
     "command_from_navsim",
     "command_from_waymo_intent",
+    "iter_samples_jsonl",
+    "write_samples_jsonl",
 ]
