@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--epsilon",
         type=float,
         default=None,
-        help="disc radius [m], mean corner distance of the final box; default 0.035 for 2048, 0.07 for 512",
+        help="disc radius [m], mean corner distance of the final box; default 0.035 for 2048, 0.1 for 512",
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the random anchor order")
     parser.add_argument(

@@ -1,0 +1,154 @@
+"""k-disc tokenizer benchmark: quantisation error, build time, encode/decode throughput.
+
+    python benchmarks/tokenizer.py [--n 2000] [--vocab-sizes 2048 512] [--skip-build] [--skip-reference]
+
+For every shipped codebook and every held-out trajectory kind (synthetic, seeds disjoint from
+the build data) it encodes the 2 Hz waypoints of 4 s trajectories (8 tokens), decodes, and
+prints median / p90 over trajectories of
+  ADE, FDE        position error at the 2 Hz waypoints [cm], ADE averaged over the 8 waypoints,
+  heading         mean absolute heading error at the 2 Hz waypoints [deg],
+  10 Hz           mean position error of the 40 decoded 10 Hz poses against the 10 Hz truth [cm],
+  naive ADE       ADE when each step is matched on its own (no error feedback), for contrast.
+Then: codebook build time on 1M segments, single-thread encode / decode throughput, and the
+error of a codebook built from box-centre poses (wrong reference point) on rear-axle turns.
+"""
+
+from __future__ import annotations
+
+import os
+
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
+
+import argparse  # noqa: E402
+import time  # noqa: E402
+from dataclasses import replace  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from nord_verl.trajectory import KDiscCodebook, VehicleBox  # noqa: E402
+from nord_verl.trajectory.se2 import relative, shift_reference, wrap_angle  # noqa: E402
+from nord_verl.trajectory.shipped import SHIPPED_RECIPES  # noqa: E402
+from nord_verl.trajectory.synthetic import DEFAULT_RANGES, sample_mixture, sample_trajectories  # noqa: E402
+from nord_verl.vehicle import PACIFICA  # noqa: E402
+
+HELD_OUT_SEED = 10_000  # build data uses seed 0 (shipped.py)
+TURN_RANGES = replace(DEFAULT_RANGES, turn_yaw_rate=(0.3, 0.45))
+CASES = (  # (label, kind, ranges)
+    ("stopped", "stopped", DEFAULT_RANGES),
+    ("urban straight 3-15 m/s", "urban_straight", DEFAULT_RANGES),
+    ("highway straight 20-35 m/s", "highway_straight", DEFAULT_RANGES),
+    ("highway straight 25 m/s", "highway_straight", replace(DEFAULT_RANGES, highway_speed=(24.5, 25.5))),
+    ("braking 1.5-6 m/s²", "braking", DEFAULT_RANGES),
+    ("left turn 0.3-0.45 rad/s", "left_turn", TURN_RANGES),
+    ("right turn 0.3-0.45 rad/s", "right_turn", TURN_RANGES),
+    ("lane change 8-30 m/s", "lane_change", DEFAULT_RANGES),
+    ("sharp / U-turn 0.1-0.2 1/m", "sharp_turn", DEFAULT_RANGES),
+)
+
+
+def errors(codebook: KDiscCodebook, truth_10hz: np.ndarray) -> dict[str, np.ndarray]:
+    """Per-trajectory errors of decode(encode(truth)); truth_10hz [N, 40, 3] (origin excluded)."""
+    truth_2hz = truth_10hz[:, 4::5]
+    ids = codebook.encode(truth_2hz)
+    decoded = codebook.decode(ids)
+    decoded_2hz = decoded[:, 4::5]
+    position = np.linalg.norm(decoded_2hz[..., :2] - truth_2hz[..., :2], axis=-1)  # [N, 8]
+    naive = codebook.decode_2hz(codebook.encode(truth_2hz, error_feedback=False))
+    return {
+        "ade": position.mean(axis=1) * 100,
+        "fde": position[:, -1] * 100,
+        "heading": np.degrees(np.abs(wrap_angle(decoded_2hz[..., 2] - truth_2hz[..., 2])).mean(axis=1)),
+        "10hz": np.linalg.norm(decoded[..., :2] - truth_10hz[..., :2], axis=-1).mean(axis=1) * 100,
+        "naive_ade": np.linalg.norm(naive[..., :2] - truth_2hz[..., :2], axis=-1).mean(axis=1) * 100,
+    }
+
+
+def quantisation_table(codebook: KDiscCodebook, n: int) -> None:
+    print(f"\n## vocab {codebook.vocab_size} (epsilon {codebook.epsilon} m, sha256 {codebook.codebook_hash[:12]}), "
+          f"{n} held-out 4 s trajectories per row; median / p90")
+    columns = ("ADE [cm]", "FDE [cm]", "heading [deg]", "10 Hz [cm]", "naive ADE [cm]")
+    print("| " + " | ".join([f"{'case':28s}"] + [f"{c:13s}" for c in columns]) + " |")
+    print("|" + "|".join(["-" * 30] + ["-" * 15] * len(columns)) + "|")
+    for index, (label, kind, ranges) in enumerate(CASES):
+        truth = sample_trajectories(kind, n, seed=HELD_OUT_SEED + index, duration_s=4.0, ranges=ranges)[:, 1:]
+        e = errors(codebook, truth)
+        cells = [f"{np.median(e[key]):5.1f} / {np.percentile(e[key], 90):5.1f}" for key in ("ade", "fde", "heading", "10hz", "naive_ade")]
+        print("| " + " | ".join([f"{label:28s}"] + [f"{c:13s}" for c in cells]) + " |")
+
+
+def throughput(codebook: KDiscCodebook, batch: int = 8192, repeats: int = 3) -> None:
+    truth = sample_mixture(batch, seed=HELD_OUT_SEED + 99, duration_s=4.0)[:, 1:][:, 4::5]
+    codebook.encode(truth[:16])  # build the KD-tree outside the timing
+    best_encode = best_decode = np.inf
+    for _ in range(repeats):
+        start = time.perf_counter()
+        ids = codebook.encode(truth)
+        best_encode = min(best_encode, time.perf_counter() - start)
+        start = time.perf_counter()
+        codebook.decode(ids)
+        best_decode = min(best_decode, time.perf_counter() - start)
+    start = time.perf_counter()
+    brute = codebook.encode(truth[:1024], brute_force=True)
+    brute_rate = 1024 / (time.perf_counter() - start)
+    assert np.array_equal(brute, ids[:1024]), "fast encoder disagrees with brute force"
+    print(f"vocab {codebook.vocab_size}: encode {batch / best_encode:,.0f} traj/s (8 tokens, batch {batch}), "
+          f"decode to 10 Hz {batch / best_decode:,.0f} traj/s, brute-force encode {brute_rate:,.0f} traj/s "
+          "(same ids)")
+
+
+def build_time() -> None:
+    recipe = SHIPPED_RECIPES[2048]
+    start = time.perf_counter()
+    logs = sample_mixture(recipe.n_trajectories, seed=recipe.data_seed, duration_s=recipe.duration_s)
+    generated = time.perf_counter() - start
+    for vocab_size in (2048, 512):
+        start = time.perf_counter()
+        codebook = KDiscCodebook.build(logs, vocab_size=vocab_size, epsilon=SHIPPED_RECIPES[vocab_size].epsilon, progress=False)
+        built = time.perf_counter() - start
+        print(f"build vocab {vocab_size} on {codebook.metadata['n_segments']:,} segments: {built:.1f} s "
+              f"(synthetic data generation {generated:.1f} s, not included); "
+              f"{codebook.metadata['covered_fraction']:.1%} of segments inside a disc")
+
+
+def reference_point_ablation(n: int) -> None:
+    """A codebook built from box-centre poses, used on rear-axle trajectories (the mismatch to avoid)."""
+    recipe = SHIPPED_RECIPES[2048]
+    logs = sample_mixture(recipe.n_trajectories, seed=recipe.data_seed, duration_s=recipe.duration_s)
+    center_logs = shift_reference(logs, PACIFICA.rear_axle_to_center)
+    wrong = KDiscCodebook.build(center_logs, vocab_size=2048, epsilon=recipe.epsilon, box=VehicleBox.pacifica("center"), progress=False)
+    right = KDiscCodebook.default(2048)
+    print("\n## reference point: rear-axle turns (0.3-0.45 rad/s) encoded with a box-centre codebook; median / p90 ADE [cm]")
+    for label, kind in (("left turn", "left_turn"), ("right turn", "right_turn")):
+        truth = sample_trajectories(kind, n, seed=HELD_OUT_SEED + 50, duration_s=4.0, ranges=TURN_RANGES)[:, 1:]
+        ade_right = errors(right, truth)["ade"]
+        ade_wrong = errors(wrong, truth)["ade"]
+        center_truth = shift_reference(truth, PACIFICA.rear_axle_to_center)
+        center_truth = relative(np.array([PACIFICA.rear_axle_to_center, 0.0, 0.0]), center_truth)
+        ade_converted = errors(wrong, center_truth)["ade"]
+        print(f"{label}: rear-axle codebook {np.median(ade_right):.1f} / {np.percentile(ade_right, 90):.1f}; "
+              f"box-centre codebook on rear-axle poses {np.median(ade_wrong):.1f} / {np.percentile(ade_wrong, 90):.1f}; "
+              f"box-centre codebook on poses converted to the centre {np.median(ade_converted):.1f} / {np.percentile(ade_converted, 90):.1f}")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--n", type=int, default=2000, help="held-out trajectories per case")
+    parser.add_argument("--vocab-sizes", type=int, nargs="+", default=[2048, 512], help="shipped codebooks to measure")
+    parser.add_argument("--skip-build", action="store_true", help="skip the 1M-segment build timing")
+    parser.add_argument("--skip-reference", action="store_true", help="skip the box-centre reference-point ablation")
+    args = parser.parse_args()
+    for vocab_size in args.vocab_sizes:
+        quantisation_table(KDiscCodebook.default(vocab_size), args.n)
+    print("\n## speed (single thread)")
+    for vocab_size in args.vocab_sizes:
+        throughput(KDiscCodebook.default(vocab_size))
+    if not args.skip_build:
+        build_time()
+    if not args.skip_reference:
+        reference_point_ablation(args.n)
+
+
+if __name__ == "__main__":
+    main()
