@@ -46,7 +46,9 @@ class DrivingBenchmark:
     driving_key: str  # the sub-metric used as r_d
     metric_keys: tuple[str, ...]  # keys of the scorer's per-trajectory dicts
     scorer: str  # "module:function" with signature (poses_10hz[G, 5N, 3], ground_truth, extra_info, **kw) -> list[dict]
-    ground_truth_check: str | None = None  # "module:function" run on every sample, also malformed ones
+    # "module:function" (ground_truth, extra_info) -> what the scorer gets as ground_truth; it runs
+    # on every sample, malformed ones too, so broken labels fail loudly and are parsed only once
+    prepare_ground_truth: str | None = None
 
     @property
     def keys(self) -> tuple[str, ...]:
@@ -70,7 +72,7 @@ BENCHMARKS: dict[str, DrivingBenchmark] = {
         driving_key="rfs_normalized",
         metric_keys=("rfs", "rfs_normalized", "ade_3s", "ade_5s"),
         scorer="nord_verl.rewards.waymo:waymo_driving_scores",
-        ground_truth_check="nord_verl.rewards.waymo:parse_ground_truth",
+        prepare_ground_truth="nord_verl.rewards.waymo:parse_ground_truth",
     ),
     "navsim": DrivingBenchmark(
         data_source="navsim",
@@ -142,8 +144,8 @@ def score_outputs(
     """NoRD reward dicts of several outputs for one prompt (e.g. a GRPO group): the complete
     ones are decoded together and scored in one call of the driving scorer."""
     benchmark = benchmark_for(data_source)
-    if benchmark.ground_truth_check is not None:
-        _import(benchmark.ground_truth_check)(ground_truth, extra_info)
+    if benchmark.prepare_ground_truth is not None:
+        ground_truth = _import(benchmark.prepare_ground_truth)(ground_truth, extra_info)
     complete = [i for i, o in enumerate(outputs) if len(o.token_ids) == benchmark.num_tokens]
     metrics: list[Mapping[str, float] | None] = [None] * len(outputs)
     if complete:

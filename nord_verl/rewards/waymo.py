@@ -55,8 +55,13 @@ def _as_float_array(value: Any) -> np.ndarray:
     return np.asarray(value, dtype=np.float64)
 
 
-def parse_ground_truth(ground_truth: Mapping[str, Any], extra_info: Mapping[str, Any] | None = None) -> WaymoFrameLabels:
-    """Validate one frame's ground truth; raise ``ValueError`` naming the bad field."""
+def parse_ground_truth(
+    ground_truth: Mapping[str, Any] | WaymoFrameLabels, extra_info: Mapping[str, Any] | None = None
+) -> WaymoFrameLabels:
+    """Validate one frame's ground truth; raise ``ValueError`` naming the bad field.
+    Already parsed labels pass through."""
+    if isinstance(ground_truth, WaymoFrameLabels):
+        return ground_truth
     where = _where(extra_info)
     if not isinstance(ground_truth, Mapping):
         raise ValueError(f"waymo_e2e ground_truth must be a dict, got {type(ground_truth).__name__}{where}")
@@ -98,12 +103,12 @@ def waymo_scores_4hz(pred_xy: np.ndarray, labels: WaymoFrameLabels) -> dict[str,
 
 def waymo_driving_scores(
     poses_10hz: np.ndarray,
-    ground_truth: Mapping[str, Any],
+    ground_truth: Mapping[str, Any] | WaymoFrameLabels,
     extra_info: Mapping[str, Any] | None = None,
     **kwargs: Any,
 ) -> list[dict[str, float]]:
     """Score ``poses_10hz[G, 50, 3]`` (decoded 10-token trajectories, t = 0.1 ... 5.0 s) against
-    one frame. Returns G dicts with keys ``rfs, rfs_normalized, ade_3s, ade_5s``; extra
+    one frame (its ground-truth dict, or :class:`WaymoFrameLabels`). Returns G dicts with keys ``rfs, rfs_normalized, ade_3s, ade_5s``; extra
     keyword arguments are accepted for interface parity with the NAVSIM scorer and unused."""
     labels = parse_ground_truth(ground_truth, extra_info)
     poses_10hz = np.asarray(poses_10hz, dtype=np.float64)
