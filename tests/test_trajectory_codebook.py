@@ -98,13 +98,20 @@ def test_shipped_codebook_quantisation_error(codebook: KDiscCodebook, kind: str,
     assert np.median(ade_2hz(codebook, truth)) < bound
 
 
-def test_encoder_uses_the_rear_axle_reference(codebook: KDiscCodebook) -> None:
-    """Box-centre poses are not rear-axle poses: converting them back restores the accuracy."""
-    rear = sample_trajectories("left_turn", 200, seed=3)
-    center = shift_reference(rear, PACIFICA.rear_axle_to_center)
-    center = relative(center[:, :1], center)  # centre trajectory in the centre frame at t = 0
-    converted = relative(shift_reference(center[:, :1], -PACIFICA.rear_axle_to_center), shift_reference(center, -PACIFICA.rear_axle_to_center))
-    np.testing.assert_allclose(converted, rear, atol=1e-9)
+def test_codebook_from_box_centre_poses_fails_on_rear_axle_turns(small_logs: np.ndarray) -> None:
+    """Tokens learned from box-centre motion carry sideslip that rear-axle turns do not have."""
+    rear = KDiscCodebook.build(small_logs, vocab_size=1024, epsilon=0.04, progress=False)
+    center_logs = shift_reference(small_logs, PACIFICA.rear_axle_to_center)
+    center = KDiscCodebook.build(center_logs, vocab_size=1024, epsilon=0.04, box=VehicleBox.pacifica("center"), progress=False)
+    turns = sample_trajectories("left_turn", 200, seed=21)[:, 1:][:, 4::5]
+    assert np.median(ade_2hz(center, turns)) > 1.8 * np.median(ade_2hz(rear, turns))  # measured 13.6 vs 6.1 cm
+
+
+def test_shift_reference_round_trip() -> None:
+    poses = sample_trajectories("sharp_turn", 20, seed=3)
+    center = shift_reference(poses, PACIFICA.rear_axle_to_center)
+    np.testing.assert_allclose(np.linalg.norm(center[..., :2] - poses[..., :2], axis=-1), PACIFICA.rear_axle_to_center)
+    np.testing.assert_allclose(shift_reference(center, -PACIFICA.rear_axle_to_center), poses, atol=1e-12)
 
 
 # ---------------------------------------------------------------- exact fast matching

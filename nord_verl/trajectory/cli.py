@@ -44,8 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--max-segments",
         type=int,
-        default=None,
-        help="bound memory with a seeded uniform subsample of this many 0.5 s segments",
+        default=4_000_000,
+        help="bound memory (~170 bytes per segment) with a seeded uniform subsample of this many 0.5 s segments",
     )
     parser.add_argument("--description", default="", help="build-data description stored in the codebook metadata")
     parser.add_argument(

@@ -40,7 +40,7 @@ FORMAT_VERSION = 1
 SEGMENT_SECONDS = SEGMENT_STEPS / SEGMENT_HZ  # [s] 0.5
 SHIPPED_VOCAB_SIZES = (512, 2048)
 DEFAULT_EPSILON = {2048: 0.035, 512: 0.1}  # [m] mean corner distance; see docs/tokenizer.md
-_CANDIDATES = 8  # KD-tree neighbours re-ranked exactly per query; fewer ones fall back to brute force
+_CANDIDATES = (8, 64)  # KD-tree neighbours re-ranked exactly per query, widened for uncertified queries
 _CERTIFY_SLACK = 1.0 - 1e-9  # float rounding between embedding and corner distances
 _BRUTE_FORCE_CHUNK = 256  # queries per brute-force block ([chunk, V] distances)
 
@@ -192,25 +192,34 @@ class KDiscCodebook:
 
         Target poses are in the frame of the pose the token starts from. Ties go to the lowest
         id, as ``argmin`` over all tokens would. Exact: the k nearest in the embedding are
-        re-ranked by the true distance, and a query whose best distance is not certified below
-        √2 × the k-th embedding distance is answered by brute force.
+        re-ranked by the true distance; a query whose best distance is not certified below
+        √2 × the k-th embedding distance (no other token can beat it) is retried with more
+        neighbours, and finally by brute force.
         """
         target_poses = np.asarray(target_poses, dtype=np.float64)
-        arrays = self._arrays
+        best = np.empty(len(target_poses), dtype=np.int64)
+        pending = np.arange(len(target_poses))
+        for k in _CANDIDATES:
+            if pending.size == 0:
+                return best
+            if k >= self.vocab_size:
+                break
+            found, certified = self._nearest_among_neighbours(target_poses[pending], k)
+            best[pending[certified]] = found[certified]
+            pending = pending[~certified]
+        if pending.size:
+            best[pending] = self.nearest_tokens_brute_force(target_poses[pending])
+        return best
+
+    def _nearest_among_neighbours(self, target_poses: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Best of the k embedding-nearest tokens [Q], and whether it is provably the global best [Q]."""
+        distance_e, candidates = self._tree_query().query(self.box.embedding(target_poses), k=k)  # [Q, k]
         target_corners = self.box.corners(target_poses)  # [Q, 4, 2]
-        k = min(_CANDIDATES, self.vocab_size)
-        embedding_distance, candidates = self._tree_query().query(self.box.embedding(target_poses), k=k)
-        candidates = candidates.reshape(len(target_poses), k)
-        embedding_distance = embedding_distance.reshape(len(target_poses), k)
-        distance = summed_corner_distance(arrays.end_corners[candidates], target_corners[:, None])  # [Q, k]
+        distance = summed_corner_distance(self._arrays.end_corners[candidates], target_corners[:, None])  # [Q, k]
         best_distance = distance.min(axis=1)
         best = np.where(distance == best_distance[:, None], candidates, self.vocab_size).min(axis=1)
-        if k < self.vocab_size:
-            bound = EMBEDDING_TO_SUMMED_DISTANCE_LOWER * embedding_distance[:, -1] * _CERTIFY_SLACK
-            uncertain = np.flatnonzero(~(best_distance < bound))
-            if uncertain.size:
-                best[uncertain] = self.nearest_tokens_brute_force(target_poses[uncertain])
-        return best
+        certified = best_distance < EMBEDDING_TO_SUMMED_DISTANCE_LOWER * distance_e[:, -1] * _CERTIFY_SLACK
+        return best, certified
 
     def nearest_tokens_brute_force(self, target_poses: np.ndarray) -> np.ndarray:
         """The reference for :meth:`nearest_tokens`: argmin of the summed corner distance over all tokens."""

@@ -26,7 +26,7 @@ Limits common to all kinds: speed in [0, 35] m/s, lateral acceleration ≤ 6 m/s
 
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -232,4 +232,4 @@ def sample_mixture(
     return poses[rng.permutation(n)]
 
 
-__all__ = ["DEFAULT_MIX", "DEFAULT_RANGES", "KINDS", "ManeuverRanges", "sample_mixture", "sample_trajectories", "replace"]
+__all__ = ["DEFAULT_MIX", "DEFAULT_RANGES", "KINDS", "ManeuverRanges", "sample_mixture", "sample_trajectories"]
