@@ -185,3 +185,85 @@ def test_malformed_states_raise_clear_error():
     states[0, 3, 5] = np.nan
     with pytest.raises(ValueError, match="states: non-finite value at index \\[0, 3, 5\\]"):
         score_states(s, states)
+
+
+# ------------------------------------------------------------------------- the NAVSIM reward path
+def to_10hz(poses_2hz: np.ndarray) -> np.ndarray:
+    """[G, 8, 3] -> [G, 40, 3] with the 2 Hz poses at indices 4, 9, … (linear in between)."""
+    knots = np.concatenate([np.zeros((len(poses_2hz), 1, 3)), poses_2hz], axis=1)  # t = 0 … 4 s
+    t = np.arange(1, 41) * 0.1
+    return np.stack([np.stack([np.interp(t, np.arange(9) * 0.5, k[:, c]) for c in range(3)], -1) for k in knots])
+
+
+def test_navsim_driving_scores_from_scene_path():
+    from nord_verl.rewards.navsim import METRIC_KEYS, navsim_driving_scores
+
+    token, group = next(iter(by_scene().items()))
+    poses = np.stack([np.array(c["poses"]) for c in group])
+    results = navsim_driving_scores(to_10hz(poses), None, {"scene_path": str(DATA / "scenes" / f"{token}.json")})
+    assert len(results) == len(group)
+    for result, case in zip(results, group):
+        assert set(result) == set(METRIC_KEYS)
+        assert result["pdm_score"] == pytest.approx(case["score"], abs=1e-6)
+        assert result["nc"] == case["no_at_fault_collisions"] and result["dac"] == case["drivable_area_compliance"]
+
+
+def test_navsim_driving_scores_from_store_and_scene_dir(tmp_path):
+    from nord_verl.rewards.navsim import navsim_driving_scores
+    from nord_verl.scenes.store import write_scene_store
+
+    tokens = list(by_scene())[:3]
+    store = tmp_path / "scenes.store"
+    write_scene_store(store, [scene(t) for t in tokens])
+    for token in tokens:
+        group = by_scene()[token]
+        poses = to_10hz(np.stack([np.array(c["poses"]) for c in group]))
+        from_store = navsim_driving_scores(poses, None, {"scene_store": str(store), "scene_token": token})
+        from_kwarg = navsim_driving_scores(poses, None, {"scene_token": token}, scene_store=str(store))
+        from_dir = navsim_driving_scores(poses, None, {"scene_token": token}, scene_dir=str(DATA / "scenes"))
+        assert from_store == from_kwarg == from_dir
+        assert [r["pdm_score"] for r in from_store] == pytest.approx([c["score"] for c in group], abs=1e-6)
+
+
+def test_navsim_non_finite_rollout_scores_zero_and_leaves_the_others():
+    from nord_verl.rewards.navsim import navsim_driving_scores
+
+    token, group = next(iter(by_scene().items()))
+    poses = to_10hz(np.stack([np.array(c["poses"]) for c in group[:3]]))
+    poses[1, 7, 0] = np.nan
+    results = navsim_driving_scores(poses, None, {"scene_path": str(DATA / "scenes" / f"{token}.json")})
+    assert results[1] == dict.fromkeys(results[1], 0.0)
+    assert results[0]["pdm_score"] == pytest.approx(group[0]["score"], abs=1e-6)
+    assert results[2]["pdm_score"] == pytest.approx(group[2]["score"], abs=1e-6)
+
+
+@pytest.mark.parametrize(
+    "extra_info, kwargs, message",
+    [
+        ({}, {}, "neither 'scene_path' nor 'scene_token'"),
+        (None, {}, "neither 'scene_path' nor 'scene_token'"),
+        ({"scene_token": "abc"}, {}, "scene 'abc' has no location"),
+        ({"scene_path": "/nonexistent/scene.json"}, {}, "scene file not found"),
+        ({"scene_token": "abc"}, {"scene_dir": "/nonexistent"}, "scene file not found"),
+    ],
+)
+def test_navsim_missing_scene_is_a_loud_error(extra_info, kwargs, message):
+    from nord_verl.rewards.navsim import SceneNotFoundError, navsim_driving_scores
+
+    with pytest.raises(SceneNotFoundError, match=message):
+        navsim_driving_scores(np.zeros((2, 40, 3)), None, extra_info, **kwargs)
+
+
+def test_navsim_wrong_token_or_store_entry_is_a_loud_error(tmp_path):
+    from nord_verl.rewards.navsim import SceneNotFoundError, navsim_driving_scores
+    from nord_verl.scenes.store import write_scene_store
+
+    token = next(iter(by_scene()))
+    with pytest.raises(SceneNotFoundError, match="extra_info.scene_token is 'other'"):
+        navsim_driving_scores(np.zeros((1, 40, 3)), None, {"scene_path": str(DATA / "scenes" / f"{token}.json"), "scene_token": "other"})
+    store = tmp_path / "one.store"
+    write_scene_store(store, [scene(token)])
+    with pytest.raises(SceneNotFoundError, match="has no scene 'missing'"):
+        navsim_driving_scores(np.zeros((1, 40, 3)), None, {"scene_store": str(store), "scene_token": "missing"})
+    with pytest.raises(ValueError, match="poses_10hz must have shape \\[G, 40, 3\\]"):
+        navsim_driving_scores(np.zeros((1, 50, 3)), None, {"scene_path": str(DATA / "scenes" / f"{token}.json")})

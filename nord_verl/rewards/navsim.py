@@ -1,0 +1,130 @@
+"""NAVSIM driving score r_d of decoded trajectories: the PDM score v1.1 of each rollout.
+
+The NoRD reward (:mod:`nord_verl.rewards.nord_reward`) calls :func:`navsim_driving_scores`
+with a GRPO group of decoded 10 Hz trajectories; the group is scored in one
+:func:`~nord_verl.rewards.pdm.pdm_score_batch` call, each rollout paired with the scene's
+PDM-Closed reference only (official pairing, so rollouts never normalise each other's EP).
+
+Where the scene comes from (first match wins):
+
+1. ``extra_info["scene_path"]``: a nord scene v1 JSON file;
+2. ``extra_info["scene_store"]`` + ``extra_info["scene_token"]``: a scene store file;
+3. reward kwargs ``scene_store=...`` or ``scene_dir=...`` (``<scene_dir>/<token>.json``)
+   with ``extra_info["scene_token"]``.
+
+Scenes are cached per process (JSON files in an LRU, stores by their own cache), together
+with the geometry and the simulated reference the scorer builds on first use. A missing
+scene is a broken setup and raises; a non-finite trajectory (model output) scores 0.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nord_verl.rewards.pdm import PDMResult, pdm_score_batch
+from nord_verl.scenes import Scene
+
+POSES_PER_SEGMENT = 5  # 10 Hz poses per 0.5 s trajectory token
+NUM_SEGMENTS = 8  # NAVSIM: 8 tokens = 4 s
+METRIC_KEYS = ("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
+SCENE_CACHE_SIZE = 4096  # scene JSON files kept per process
+
+
+class SceneNotFoundError(LookupError):
+    """The scene of a sample cannot be located: a setup error, never a zero reward."""
+
+
+def navsim_driving_scores(
+    poses_10hz: np.ndarray,  # [G, 5*8, 3] decoded at 10 Hz, ego rear-axle frame
+    ground_truth: Any,
+    extra_info: Mapping[str, Any] | None,
+    **kwargs: Any,
+) -> list[dict[str, float]]:
+    """Per rollout the PDM score and its sub-metrics: keys ``pdm_score, nc, dac, ddc, ttc, ep, comfort``.
+
+    The scorer takes the 2 Hz poses ``poses_10hz[:, 4::5]`` (t = 0.5 … 4.0 s). `ground_truth`
+    is not used: the PDM score needs the scene, not the logged trajectory. A rollout with
+    any non-finite pose scores 0 on every key. Reward kwargs
+    ``scene_store`` / ``scene_dir`` give default scene locations (see the module docstring).
+    """
+    poses_10hz = _check_poses_10hz(poses_10hz)
+    poses = poses_10hz[:, POSES_PER_SEGMENT - 1 :: POSES_PER_SEGMENT]  # [G, 8, 3] at t = 0.5 … 4.0 s
+    scene = find_scene(extra_info, **kwargs)
+    finite = np.isfinite(poses_10hz).all(axis=(1, 2))
+    results: list[dict[str, float]] = [dict.fromkeys(METRIC_KEYS, 0.0) for _ in range(len(poses))]
+    if finite.any():
+        for i, result in zip(np.flatnonzero(finite), pdm_score_batch(scene, poses[finite])):
+            results[i] = result_dict(result)
+    return results
+
+
+def result_dict(result: PDMResult) -> dict[str, float]:
+    """A :class:`PDMResult` under the reward's metric names."""
+    return {
+        "pdm_score": result.score,
+        "nc": result.nc,
+        "dac": result.dac,
+        "ddc": result.ddc,
+        "ttc": result.ttc,
+        "ep": result.ep,
+        "comfort": result.comfort,
+    }
+
+
+def find_scene(extra_info: Mapping[str, Any] | None, scene_store: str | None = None, scene_dir: str | None = None, **_: Any) -> Scene:
+    """The scene of one sample, from `extra_info` or the reward kwargs (module docstring)."""
+    info = extra_info if isinstance(extra_info, Mapping) else {}
+    token = info.get("scene_token")
+    if info.get("scene_path"):
+        scene = load_scene_json(info["scene_path"])
+        if token is not None and scene.token != str(token):
+            raise SceneNotFoundError(f"{info['scene_path']}: holds scene {scene.token!r}, but extra_info.scene_token is {token!r}")
+        return scene
+    store_path = info.get("scene_store") or scene_store
+    if token is None:
+        raise SceneNotFoundError(
+            "NAVSIM reward: extra_info has neither 'scene_path' nor 'scene_token' "
+            f"(keys: {sorted(info)}); the RL parquet must say which scene each prompt is"
+        )
+    if store_path:
+        from nord_verl.scenes.store import SceneStore
+
+        store = SceneStore.open(store_path)
+        if str(token) not in store:
+            raise SceneNotFoundError(f"{store_path}: scene store has no scene {token!r}")
+        return store.get(str(token))
+    if scene_dir:
+        return load_scene_json(Path(scene_dir) / f"{token}.json")
+    raise SceneNotFoundError(
+        f"NAVSIM reward: scene {token!r} has no location: set extra_info.scene_store, or the reward "
+        "kwarg scene_store / scene_dir (+reward.custom_reward_function.reward_kwargs.scene_store=...)"
+    )
+
+
+def load_scene_json(path: str | os.PathLike) -> Scene:
+    """A scene JSON file, parsed once per process (reloaded when the file changes)."""
+    resolved = Path(path).expanduser().resolve()
+    try:
+        mtime_ns = resolved.stat().st_mtime_ns
+    except FileNotFoundError:
+        raise SceneNotFoundError(f"{path}: scene file not found") from None
+    return _load_scene_json(str(resolved), mtime_ns)
+
+
+@lru_cache(maxsize=SCENE_CACHE_SIZE)
+def _load_scene_json(path: str, mtime_ns: int) -> Scene:
+    return Scene.from_json(path)
+
+
+def _check_poses_10hz(poses_10hz: np.ndarray) -> np.ndarray:
+    array = np.asarray(poses_10hz, dtype=np.float64)
+    expected = (POSES_PER_SEGMENT * NUM_SEGMENTS, 3)
+    if array.ndim != 3 or array.shape[1:] != expected:
+        raise ValueError(f"navsim_driving_scores: poses_10hz must have shape [G, {expected[0]}, 3] (x, y, heading at 10 Hz), got {list(array.shape)}")
+    return array
