@@ -181,6 +181,7 @@ class SceneStoreWriter:
         self.compression = compression
         self.level = level
         self._tmp = self.path.with_name(f".{self.path.name}.tmp-{os.getpid()}")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
         self._file = open(self._tmp, "wb")
         self._file.write(MAGIC)
         self._offset = len(MAGIC)

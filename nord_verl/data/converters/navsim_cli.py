@@ -1,0 +1,388 @@
+"""`nord-verl convert-navsim`: OpenScene logs + NAVSIM v1.1 metric cache -> samples, parquet, scene store.
+
+Output under ``OUT/<name>/`` (``name``: ``--name``, else the split YAML's file name)::
+
+    parts/<log>.json          samples and counts of one log (resume unit)
+    scene_store.parts/*.store scenes of a chunk of metric-cache files (resume unit)
+    scenes.store              the scene store the PDM reward reads (extra_info["scene_store"])
+    samples.jsonl             all samples (DrivingSample.to_dict per line), with scene references
+    samples_without_scene.txt tokens of samples whose scene is not in the metric cache
+    sft-*.parquet             SFT rows (all samples; or sft_train / sft_val with --paper-sets)
+    rl-*.parquet              RL rows (samples with a scene; the paper's RL set with --paper-sets)
+    report.json               counts: logs, scenes, samples, skipped by reason, matching
+
+Logs and cache chunks are converted in parallel (``--workers``); a rerun with the same
+settings skips finished logs and chunks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import hashlib
+import json
+import multiprocessing
+import os
+import shutil
+import sys
+from collections import Counter
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from tqdm.auto import tqdm
+
+from nord_verl.data.converters.openscene import (
+    CAMERA_FOR_SLOT,
+    LogFormatError,
+    SampleSkipped,
+    SceneFilter,
+    load_log,
+    scene_to_sample,
+    split_scenes,
+)
+from nord_verl.data.sample import DrivingSample, NavsimSceneRef
+from nord_verl.scenes.metric_cache import MetricCacheError, metric_cache_paths, read_metric_cache
+from nord_verl.scenes.safe_pickle import DisallowedPickleError
+from nord_verl.scenes.store import SceneStore, SceneStoreError, SceneStoreWriter, merge_scene_stores
+
+SETTINGS_FILE = "convert_settings.json"
+STORE_NAME = "scenes.store"
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--logs", required=True, type=Path, help="folder of OpenScene log pickles (navsim_logs/<split>, one <log>.pkl each)")
+    parser.add_argument("--sensors", required=True, type=Path, help="sensor_blobs/<split>: the root the logs' camera data_path entries are relative to")
+    parser.add_argument(
+        "--metric-cache", type=Path, default=None,
+        help="NAVSIM v1.1 metric-cache folder (with metadata/*.csv) of the same split; builds the scene store for the "
+        "PDM reward. Without it only SFT data is written",
+    )
+    parser.add_argument(
+        "--split-yaml", required=True, type=Path,
+        help="NAVSIM scene filter: train_test_split/scene_filter/<split>.yaml, or train_test_split/<split>.yaml (log_names, "
+        "tokens, num_history_frames, num_future_frames, frame_interval, has_route, max_scenes)",
+    )
+    parser.add_argument("--out", required=True, type=Path, help="output folder; results go to OUT/<name>/")
+    parser.add_argument("--name", default=None, help="output sub-folder and split name (default: the YAML file name, e.g. navtrain)")
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="worker processes (default: CPUs - 1)")
+    parser.add_argument("--past-frames", type=int, default=3, help="2 Hz past poses per sample (NoRD: 3 = 1.5 s; default 3)")
+    parser.add_argument("--future-frames", type=int, default=8, help="2 Hz future poses per sample (NoRD: 8 = 4 s; default 8)")
+    parser.add_argument(
+        "--copy-images", action="store_true",
+        help="copy the three camera JPEGs into OUT/<name>/images/ (a self-contained data folder) instead of referring to --sensors",
+    )
+    parser.add_argument(
+        "--scene-store-ref", default=None,
+        help="the scene-store path written into samples and RL rows (default: the absolute path of OUT/<name>/scenes.store); "
+        "set it to where the store will be on the training machines",
+    )
+    parser.add_argument("--cache-chunk-size", type=int, default=256, help="metric-cache files per scene-store part (default 256)")
+    parser.add_argument(
+        "--skip-corrupt", action="store_true",
+        help="skip unreadable log pickles and metric-cache files, listing them in report.json (default: stop with an error)",
+    )
+    parser.add_argument(
+        "--paper-sets", action="store_true",
+        help="write the NoRD paper's sets: SFT 80/20 train/val split (sft_train, sft_val) and the filtered, class-balanced "
+        "RL set (rl); default: sft = all samples, rl = all samples with a scene",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the --paper-sets split and balancing (default 0)")
+    parser.add_argument("--no-parquet", action="store_true", help="only write samples.jsonl and the scene store")
+    parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
+    parser.add_argument(
+        "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
+        help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
+    )
+    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
+    parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+# ----------------------------------------------------------------------------- logs -> samples
+
+
+@dataclass(frozen=True)
+class LogTask:
+    log_path: str
+    part_path: str
+    sensors_dir: str
+    out_dir: str
+    scene_filter: SceneFilter
+    past: int
+    future: int
+    copy_images: bool
+    skip_corrupt: bool
+
+
+def convert_log(task: LogTask) -> dict:
+    """Samples of one log, written to the part file (atomically); returns the part's content."""
+    counts: Counter = Counter()
+    problems: list[str] = []
+    samples: list[dict] = []
+    try:
+        frames = load_log(task.log_path)
+    except (LogFormatError, DisallowedPickleError, OSError, EOFError, ValueError) as e:
+        if not task.skip_corrupt:
+            raise
+        frames = []
+        counts["unreadable_log"] += 1
+        problems.append(str(e))
+    scenes = split_scenes(frames, task.scene_filter)
+    counts["scenes"] += len(scenes)
+    out_dir = Path(task.out_dir)
+    for token, window in scenes:
+        try:
+            sample = scene_to_sample(
+                token, window, task.scene_filter, Path(task.sensors_dir), past=task.past, future=task.future, source=task.log_path
+            )
+        except SampleSkipped as e:
+            counts[e.reason] += 1
+            if len(problems) < 20:
+                problems.append(str(e))
+            continue
+        if task.copy_images:
+            sample = _copy_images(sample, out_dir)
+        samples.append(sample.to_dict())
+    part = {"log": task.log_path, "counts": dict(counts), "problems": problems, "samples": samples}
+    _write_json_atomic(Path(task.part_path), part)
+    return part
+
+
+def _copy_images(sample: DrivingSample, out_dir: Path) -> DrivingSample:
+    images = []
+    for slot, source in zip(CAMERA_FOR_SLOT, sample.images):
+        rel = f"images/{sample.meta['log_name']}/{CAMERA_FOR_SLOT[slot]}/{sample.sample_id}.jpg"
+        target = out_dir / rel
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+        images.append(str(target.resolve()))
+    return replace(sample, images=tuple(images))
+
+
+def _write_json_atomic(path: Path, value) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(value))
+    os.replace(tmp, path)
+
+
+# ----------------------------------------------------------------------------- metric cache -> store
+
+
+@dataclass(frozen=True)
+class StoreTask:
+    paths: tuple[str, ...]
+    part_path: str
+    skip_corrupt: bool
+
+
+def build_store_part(task: StoreTask) -> dict:
+    """Convert a chunk of metric-cache files into one scene-store part."""
+    problems = []
+    with SceneStoreWriter(task.part_path) as writer:
+        for path in task.paths:
+            try:
+                writer.add(read_metric_cache(path))
+            except (MetricCacheError, DisallowedPickleError, OSError, EOFError, ValueError) as e:
+                if not task.skip_corrupt:
+                    raise
+                problems.append(str(e))
+        count = len(writer)
+    return {"part": task.part_path, "scenes": count, "problems": problems}
+
+
+@contextlib.contextmanager
+def _pool(workers: int, tasks: int):
+    if workers <= 1 or tasks <= 1:
+        yield None
+        return
+    with multiprocessing.get_context("fork").Pool(min(workers, tasks)) as pool:
+        yield pool
+
+
+def _run(function, tasks, workers: int, desc: str, progress: bool, unit: str, weight=lambda task: 1):
+    bar = tqdm(total=sum(weight(t) for t in tasks), desc=desc, unit=unit, disable=not progress)
+    with _pool(workers, len(tasks)) as pool:
+        for task, result in zip(tasks, pool.imap(function, tasks) if pool else map(function, tasks)):
+            bar.update(weight(task))
+            yield result
+    bar.close()
+
+
+def _check_settings(out_dir: Path, settings: dict) -> None:
+    path = out_dir / SETTINGS_FILE
+    if path.is_file() and json.loads(path.read_text()) != settings:
+        raise ValueError(
+            f"{path}: an earlier run used other settings {json.loads(path.read_text())}; this run uses {settings}. "
+            "Use a new --out folder or --name, or delete the old one."
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
+
+
+def convert(args: argparse.Namespace) -> dict:
+    """Run the conversion; returns the report."""
+    scene_filter = SceneFilter.from_yaml(args.split_yaml)
+    name = args.name or args.split_yaml.stem
+    out_dir = args.out / name
+    progress = not args.no_progress
+    if not args.logs.is_dir():
+        raise FileNotFoundError(f"--logs {args.logs}: folder not found")
+    if not args.sensors.is_dir():
+        raise FileNotFoundError(f"--sensors {args.sensors}: folder not found")
+    _check_settings(
+        out_dir,
+        {
+            "split_yaml": str(args.split_yaml.resolve()),
+            "past_frames": args.past_frames,
+            "future_frames": args.future_frames,
+            "copy_images": args.copy_images,
+        },
+    )
+    if args.past_frames > scene_filter.num_history_frames - 1 or args.future_frames > scene_filter.num_future_frames:
+        raise ValueError(
+            f"--past-frames {args.past_frames} / --future-frames {args.future_frames} do not fit the scenes of "
+            f"{args.split_yaml} ({scene_filter.num_history_frames} history, {scene_filter.num_future_frames} future frames)"
+        )
+
+    logs = sorted(args.logs.glob("*.pkl"))
+    missing_logs: list[str] = []
+    if scene_filter.log_names is not None:
+        wanted = set(scene_filter.log_names)
+        missing_logs = sorted(wanted - {p.stem for p in logs})
+        logs = [p for p in logs if p.stem in wanted]
+    if not logs:
+        raise FileNotFoundError(f"--logs {args.logs}: no log pickle of split {name} found")
+    tasks = [
+        LogTask(str(p), str(out_dir / "parts" / f"{p.stem}.json"), str(args.sensors), str(out_dir), scene_filter,
+                args.past_frames, args.future_frames, args.copy_images, args.skip_corrupt)
+        for p in logs
+    ]
+    todo = [t for t in tasks if not Path(t.part_path).is_file()]
+    list(_run(convert_log, todo, args.workers, f"logs {name}", progress, "log"))
+
+    counts: Counter = Counter()
+    problems: list[str] = []
+    samples: list[DrivingSample] = []
+    for task in tasks:
+        part = json.loads(Path(task.part_path).read_text())
+        counts.update(part["counts"])
+        problems.extend(part["problems"])
+        samples.extend(DrivingSample.from_dict(s) for s in part["samples"])
+    if scene_filter.max_scenes is not None:
+        samples = samples[: scene_filter.max_scenes]
+
+    report: dict = {
+        "name": name,
+        "logs": len(logs),
+        "logs_converted_now": len(todo),
+        "logs_listed_but_missing": missing_logs,
+        "scenes": counts.pop("scenes", 0),
+        "samples": len(samples),
+        "skipped": dict(counts),
+        "problems": problems[:50],
+    }
+    if args.metric_cache is not None:
+        samples = attach_scene_store(samples, args, out_dir, report, progress)
+    from nord_verl.data.sample import write_samples_jsonl
+
+    write_samples_jsonl(samples, out_dir / "samples.jsonl")
+    if not args.no_parquet and samples:
+        report["parquet"] = write_parquet(name, out_dir, samples, args)
+    (out_dir / "report.json").write_text(json.dumps(report, indent=1))
+    return report
+
+
+def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, out_dir: Path, report: dict, progress: bool) -> list[DrivingSample]:
+    """Build OUT/<name>/scenes.store from the metric cache and point every matched sample at it."""
+    paths = metric_cache_paths(args.metric_cache)
+    tokens = [s.sample_id for s in samples]
+    needed = sorted(t for t in set(tokens) if t in paths)
+    store_path = out_dir / STORE_NAME
+    if _store_tokens(store_path) != needed:
+        parts_dir = out_dir / "scene_store.parts"
+        chunks = [needed[i : i + args.cache_chunk_size] for i in range(0, len(needed), args.cache_chunk_size)]
+        tasks = [
+            StoreTask(
+                tuple(str(paths[t]) for t in chunk),
+                str(parts_dir / f"{hashlib.sha1(' '.join(chunk).encode()).hexdigest()[:16]}.store"),
+                args.skip_corrupt,
+            )
+            for chunk in chunks
+        ]
+        todo = [t for t in tasks if not Path(t.part_path).is_file()]
+        for result in _run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)):
+            report.setdefault("cache_problems", []).extend(result["problems"])
+        merge_scene_stores(store_path, [t.part_path for t in tasks])
+    in_store = set(_store_tokens(store_path) or ())
+    without = [t for t in tokens if t not in in_store]
+    reference = args.scene_store_ref or str(store_path.resolve())
+    report["scene_store"] = str(store_path)
+    report["scene_store_ref"] = reference
+    report["metric_cache_files"] = len(paths)
+    report["samples_with_scene"] = len(tokens) - len(without)
+    report["samples_without_scene"] = len(without)
+    report["cache_scenes_without_sample"] = len(set(paths) - set(tokens))
+    (out_dir / "samples_without_scene.txt").write_text("".join(t + "\n" for t in without))
+    return [
+        replace(s, scene=NavsimSceneRef(scene_token=s.sample_id, scene_store=reference)) if s.sample_id in in_store else s
+        for s in samples
+    ]
+
+
+def _store_tokens(path: Path) -> list[str] | None:
+    """Sorted tokens of the store at ``path``, or None if there is none (or it is unreadable)."""
+    if not path.is_file():
+        return None
+    try:
+        with SceneStore(path) as store:
+            return sorted(store.tokens())
+    except SceneStoreError:
+        return None
+
+
+def write_parquet(name: str, out_dir: Path, samples: list[DrivingSample], args: argparse.Namespace) -> dict:
+    from nord_verl.data.filters import RLSetConfig, build_rl_set, split_navsim_sft
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
+    from nord_verl.data.prompt import PromptConfig
+
+    prompt = PromptConfig(vocab_size=args.vocab_size, codebook_path=str(args.codebook) if args.codebook else None)
+    writer = WriterConfig(shard_size=args.shard_size, image_mode=args.image_mode, image_root=str(out_dir), progress=not args.no_progress)
+    with_scene = [s for s in samples if s.scene is not None]
+    rows: dict = {}
+    if args.paper_sets:
+        split = split_navsim_sft(samples, seed=args.seed)
+        rows["sft_train"] = write_sft_parquet(split.train, out_dir, name="sft_train", prompt=prompt, writer=writer).rows
+        rows["sft_val"] = write_sft_parquet(split.val, out_dir, name="sft_val", prompt=prompt, writer=writer).rows
+        rl_samples, rl_report = build_rl_set(with_scene, RLSetConfig(seed=args.seed))
+        print(split.report)
+        print(rl_report)
+    else:
+        rows["sft"] = write_sft_parquet(samples, out_dir, name="sft", prompt=prompt, writer=writer).rows
+        rl_samples = with_scene
+    if rl_samples:
+        rows["rl"] = write_rl_parquet(rl_samples, out_dir, name="rl", split=name, prompt=prompt, writer=writer).rows
+    return rows
+
+
+def main(args: argparse.Namespace) -> int:
+    try:
+        report = convert(args)
+    except (LogFormatError, DisallowedPickleError, MetricCacheError, FileNotFoundError, ValueError) as e:
+        print(f"convert-navsim: error: {e}", file=sys.stderr)
+        return 1
+    skipped = {k: v for k, v in report["skipped"].items() if v}
+    line = f"{report['name']}: {report['logs']} logs, {report['scenes']} scenes, {report['samples']} samples"
+    if skipped:
+        line += f", skipped {json.dumps(skipped)}"
+    if "samples_with_scene" in report:
+        line += f"; {report['samples_with_scene']} with a scene in {report['scene_store']}, {report['samples_without_scene']} without"
+    if "parquet" in report:
+        line += f"; parquet rows {json.dumps(report['parquet'])}"
+    print(line)
+    return 0
+
+
+__all__ = ["add_arguments", "attach_scene_store", "build_store_part", "convert", "convert_log", "main"]

@@ -1,0 +1,234 @@
+"""OpenScene / NAVSIM logs -> scenes -> driving samples, without navsim or nuplan.
+
+A log (``navsim_logs/<split>/<log>.pkl``) is a pickled list of frame dicts at 2 Hz
+(pdm_score.md §10.2). It is read with the allow-listed unpickler (plain containers and
+numpy only). Scenes are cut exactly as NAVSIM's ``filter_scenes`` does: windows of
+``num_history_frames + num_future_frames`` frames starting every ``frame_interval`` frames,
+dropping short windows, windows without a route at the current frame (``has_route``),
+and windows whose token (the current frame, history index ``num_history_frames - 1``) is
+not in the split's token list. A sample takes from its scene:
+
+* images: CAM_L0, CAM_F0, CAM_R0 of the current frame (``sensor_blobs/<data_path>``);
+* ``past_poses``: the ``past`` frames before the current one, ``future_poses``: the ``future``
+  frames after it, both in the current rear-axle frame as NAVSIM's
+  ``convert_absolute_to_relative_se2_array`` computes them (heading = pyquaternion yaw);
+* velocity / acceleration: ``ego_dynamic_state`` of the current frame (ego frame);
+* the command: the current frame's ``driving_command`` one-hot (left, straight, right, unknown).
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nord_verl.data.sample import CAMERAS, DrivingSample, command_from_navsim
+from nord_verl.scenes.safe_pickle import safe_load
+
+CAMERA_FOR_SLOT = dict(zip(CAMERAS, ("CAM_L0", "CAM_F0", "CAM_R0")))  # sample slot -> OpenScene camera
+FRAME_KEYS = (
+    "token",
+    "log_name",
+    "roadblock_ids",
+    "ego2global_translation",
+    "ego2global_rotation",
+    "ego_dynamic_state",
+    "driving_command",
+    "cams",
+)
+QUATERNION_UNIT_TOLERANCE = 1e-14  # pyquaternion's is_unit tolerance
+
+
+class LogFormatError(ValueError):
+    """An OpenScene log that lacks what a sample needs; names the file, frame and key."""
+
+
+@dataclass(frozen=True)
+class SceneFilter:
+    """NAVSIM's ``SceneFilter`` (navsim/common/dataclasses.py), the fields that select scenes."""
+
+    num_history_frames: int = 4
+    num_future_frames: int = 10
+    frame_interval: int = 1
+    has_route: bool = True
+    max_scenes: int | None = None
+    log_names: tuple[str, ...] | None = None
+    tokens: frozenset[str] | None = None
+
+    def __post_init__(self) -> None:
+        if self.num_history_frames < 1 or self.num_future_frames < 0 or self.frame_interval < 1:
+            raise ValueError(
+                f"SceneFilter: num_history_frames >= 1, num_future_frames >= 0 and frame_interval >= 1 needed, got "
+                f"{self.num_history_frames}, {self.num_future_frames}, {self.frame_interval}"
+            )
+
+    @property
+    def num_frames(self) -> int:
+        return self.num_history_frames + self.num_future_frames
+
+    @classmethod
+    def from_yaml(cls, path: str | os.PathLike) -> SceneFilter:
+        """Read a NAVSIM scene-filter YAML (``scene_filter/navtrain.yaml``), or a train-test-split YAML
+        whose ``defaults`` name one (``navtrain.yaml`` with ``- scene_filter: navtrain``)."""
+        import yaml
+
+        path = Path(path)
+        try:
+            config = yaml.safe_load(path.read_text())
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: split YAML not found") from None
+        if not isinstance(config, Mapping):
+            raise ValueError(f"{path}: expected a YAML mapping, got {type(config).__name__}")
+        for default in config.get("defaults") or []:
+            if isinstance(default, Mapping) and "scene_filter" in default:
+                nested = path.parent / "scene_filter" / f"{default['scene_filter']}.yaml"
+                return cls.from_yaml(nested)
+        known = {"num_history_frames", "num_future_frames", "frame_interval", "has_route", "max_scenes", "log_names", "tokens"}
+        values = {k: v for k, v in config.items() if k in known}
+        if not values:
+            raise ValueError(f"{path}: no scene-filter keys ({sorted(known)}) found")
+        for key in ("log_names", "tokens"):
+            if values.get(key) is not None and not isinstance(values[key], list):
+                raise ValueError(f"{path}: field {key!r}: expected a list, got {type(values[key]).__name__}")
+        return cls(
+            num_history_frames=int(values.get("num_history_frames", 4)),
+            num_future_frames=int(values.get("num_future_frames", 10)),
+            frame_interval=int(values.get("frame_interval", 1)),
+            has_route=bool(values.get("has_route", True)),
+            max_scenes=None if values.get("max_scenes") is None else int(values["max_scenes"]),
+            log_names=None if values.get("log_names") is None else tuple(str(n) for n in values["log_names"]),
+            tokens=None if values.get("tokens") is None else frozenset(str(t) for t in values["tokens"]),
+        )
+
+
+def load_log(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The frame dicts of one log pickle (allow-listed unpickling; plain containers and numpy only)."""
+    path = Path(path)
+    with path.open("rb") as f:
+        frames = safe_load(f, source=str(path))
+    if not isinstance(frames, list):
+        raise LogFormatError(f"{path}: expected a list of frame dicts, got {type(frames).__name__}")
+    for i, frame in enumerate(frames):
+        if not isinstance(frame, Mapping):
+            raise LogFormatError(f"{path}: frame {i}: expected a dict, got {type(frame).__name__}")
+        missing = [k for k in FRAME_KEYS if k not in frame]
+        if missing:
+            raise LogFormatError(f"{path}: frame {i} (token {frame.get('token')!r}): missing key(s) {missing}")
+    return frames
+
+
+def yaw_from_quaternion(q: np.ndarray) -> np.ndarray:
+    """pyquaternion's ``Quaternion(w, x, y, z).yaw_pitch_roll[0]`` for ``q  # [..., 4]``."""
+    q = np.asarray(q, dtype=np.float64)
+    sum_of_squares = np.sum(q * q, axis=-1, keepdims=True)
+    unit = np.abs(1.0 - sum_of_squares) < QUATERNION_UNIT_TOLERANCE
+    q = np.where(unit, q, q / np.sqrt(sum_of_squares))
+    w, x, y, z = np.moveaxis(q, -1, 0)
+    return np.arctan2(2.0 * (w * z - x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def global_poses(frames: Sequence[Mapping[str, Any]]) -> np.ndarray:
+    """``[T, 3]`` global rear-axle (x, y, yaw) of each frame."""
+    translation = np.array([np.asarray(f["ego2global_translation"], dtype=np.float64)[:2] for f in frames])
+    rotation = np.array([np.asarray(f["ego2global_rotation"], dtype=np.float64) for f in frames])
+    return np.column_stack([translation, yaw_from_quaternion(rotation)])
+
+
+def relative_poses(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
+    """``poses  # [T, 3]`` in the frame of ``origin  # [3]`` (NAVSIM ``convert_absolute_to_relative_se2_array``)."""
+    theta = -origin[2]
+    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
+    relative = poses - origin[None, :]
+    relative[:, :2] = relative[:, :2] @ rotation.T
+    relative[:, 2] = np.arctan2(np.sin(relative[:, 2]), np.cos(relative[:, 2]))
+    return relative
+
+
+def split_scenes(frames: Sequence[Mapping[str, Any]], scene_filter: SceneFilter) -> list[tuple[str, list[Mapping[str, Any]]]]:
+    """(token, frames of the scene) for every scene of one log that passes the filter, in log order."""
+    n, current = scene_filter.num_frames, scene_filter.num_history_frames - 1
+    scenes = []
+    for start in range(0, len(frames), scene_filter.frame_interval):
+        window = list(frames[start : start + n])
+        if len(window) < n:
+            continue
+        if scene_filter.has_route and len(window[current]["roadblock_ids"]) == 0:
+            continue
+        token = str(window[current]["token"])
+        if scene_filter.tokens is not None and token not in scene_filter.tokens:
+            continue
+        scenes.append((token, window))
+    return scenes
+
+
+class SampleSkipped(Exception):
+    def __init__(self, reason: str, detail: str):
+        self.reason = reason
+        super().__init__(detail)
+
+
+def scene_to_sample(
+    token: str,
+    window: Sequence[Mapping[str, Any]],
+    scene_filter: SceneFilter,
+    sensors_dir: Path,
+    *,
+    past: int = 3,
+    future: int = 8,
+    source: str = "",
+) -> DrivingSample:
+    """The driving sample of one scene (see the module docstring). Raises :class:`SampleSkipped`."""
+    current = scene_filter.num_history_frames - 1
+    if past > current or future > scene_filter.num_future_frames:
+        raise ValueError(
+            f"past={past} / future={future} frames do not fit a scene of {scene_filter.num_history_frames} history "
+            f"and {scene_filter.num_future_frames} future frames"
+        )
+    frame = window[current]
+    poses = global_poses(window[current - past : current + future + 1])  # [past + 1 + future, 3]
+    relative = relative_poses(poses[past], poses)
+    images = []
+    for slot, camera in CAMERA_FOR_SLOT.items():
+        cams = frame["cams"]
+        if camera not in cams or "data_path" not in cams[camera]:
+            raise SampleSkipped("missing_camera", f"{source}: scene {token}: no {camera} in the frame's cams")
+        path = sensors_dir / str(cams[camera]["data_path"])
+        if not path.is_file():
+            raise SampleSkipped("missing_image", f"{source}: scene {token}: image not found: {path}")
+        images.append(str(path.resolve()))
+    dynamic = np.asarray(frame["ego_dynamic_state"], dtype=np.float64).reshape(-1)
+    if dynamic.shape != (4,):
+        raise LogFormatError(f"{source}: scene {token}: ego_dynamic_state must be [vx, vy, ax, ay], got {dynamic.tolist()}")
+    try:
+        command = command_from_navsim(frame["driving_command"])
+    except ValueError as e:
+        raise LogFormatError(f"{source}: scene {token}: {e}") from None
+    return DrivingSample(
+        sample_id=token,
+        benchmark="navsim",
+        images=tuple(images),
+        past_poses=relative[:past],
+        velocity=dynamic[:2],
+        acceleration=dynamic[2:],
+        command=command,
+        future_poses=relative[past + 1 :],
+        meta={"log_name": str(frame["log_name"]), "timestamp": int(frame.get("timestamp", 0))},
+    )
+
+
+__all__ = [
+    "CAMERA_FOR_SLOT",
+    "LogFormatError",
+    "SampleSkipped",
+    "SceneFilter",
+    "global_poses",
+    "load_log",
+    "relative_poses",
+    "scene_to_sample",
+    "split_scenes",
+    "yaw_from_quaternion",
+]

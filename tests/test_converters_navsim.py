@@ -1,0 +1,175 @@
+"""NAVSIM converter: OpenScene logs (made here) + the official metric-cache files -> samples, store, parquet."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from nord_verl.data.converters import navsim_cli
+from nord_verl.data.converters.openscene import SceneFilter, load_log, relative_poses, split_scenes, yaw_from_quaternion
+from nord_verl.data.converters.synthetic import ArcMotion, synthetic_openscene_log, write_openscene_log
+from nord_verl.scenes.metric_cache import read_metric_cache
+from nord_verl.scenes.safe_pickle import DisallowedPickleError
+from nord_verl.scenes.store import SceneStore
+
+DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pdm_public"
+CACHE = DATA / "metric_cache"
+CACHE_TOKENS = {"log_a": (3, "1e14b33638449cdd"), "log_b": (5, "17365788e1392f38")}  # frame index -> official cache token
+MOTIONS = {"log_a": ArcMotion(9.0, 0.4, 0.02), "log_b": ArcMotion(5.0, -0.3, -0.03), "log_c": ArcMotion(3.0, 0.0, 0.0)}
+ORIGINS = {"log_a": (331234.5, 4690123.25, 0.7), "log_b": (587000.0, 4477000.0, -2.9), "log_c": (0.0, 0.0, 0.0)}
+FRAMES = {"log_a": 20, "log_b": 16, "log_c": 15}
+
+
+def _make_dataset(root: Path) -> dict[str, list[dict]]:
+    logs = {}
+    for name in ("log_a", "log_b", "log_c"):
+        frames = synthetic_openscene_log(
+            name, FRAMES[name], MOTIONS[name], sensor_root=root / "sensor_blobs", origin=ORIGINS[name],
+            command={"log_a": 0, "log_b": 2, "log_c": 1}[name], no_route_frames=(5,) if name == "log_a" else (),
+        )
+        if name in CACHE_TOKENS:
+            index, token = CACHE_TOKENS[name]
+            frames[index]["token"] = token
+        write_openscene_log(root / "navsim_logs" / f"{name}.pkl", frames)
+        logs[name] = frames
+    # The scene filter: log_c is not in the split, one listed log is absent; all tokens of log_a and
+    # log_b are allowed except the current frame of log_b's second window.
+    tokens = [f["token"] for name in ("log_a", "log_b") for f in logs[name]]
+    tokens.remove(logs["log_b"][4]["token"])
+    config = {
+        "_target_": "navsim.common.dataclasses.SceneFilter",
+        "num_history_frames": 4,
+        "num_future_frames": 10,
+        "frame_interval": 1,
+        "has_route": True,
+        "max_scenes": None,
+        "log_names": ["log_a", "log_b", "log_missing"],
+        "tokens": tokens,
+    }
+    (root / "scene_filter").mkdir()
+    (root / "scene_filter" / "navmini.yaml").write_text(yaml.safe_dump(config))
+    (root / "navmini.yaml").write_text("defaults:\n  - scene_filter: navmini\n\ndata_split: mini\n")
+    return logs
+
+
+def _args(root: Path, **overrides) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    navsim_cli.add_arguments(parser)
+    args = parser.parse_args(
+        ["--logs", str(root / "navsim_logs"), "--sensors", str(root / "sensor_blobs"), "--metric-cache", str(CACHE),
+         "--split-yaml", str(root / "navmini.yaml"), "--out", str(root / "out"), "--workers", "1", "--no-progress"]
+    )
+    for key, value in overrides.items():
+        setattr(args, key, value)
+    return args
+
+
+def test_scene_filter_yaml_and_scene_windows(tmp_path):
+    logs = _make_dataset(tmp_path)
+    scene_filter = SceneFilter.from_yaml(tmp_path / "navmini.yaml")  # follows defaults -> scene_filter/navmini.yaml
+    assert (scene_filter.num_history_frames, scene_filter.num_future_frames, scene_filter.num_frames) == (4, 10, 14)
+    assert scene_filter.log_names == ("log_a", "log_b", "log_missing")
+    scenes = split_scenes(logs["log_a"], scene_filter)
+    # windows start at 0 … 6 (20 frames, 14 per window); start 2 has no route at its current frame 5
+    assert [t for t, _ in scenes] == [logs["log_a"][s + 3]["token"] for s in (0, 1, 3, 4, 5, 6)]
+    assert [t for t, _ in split_scenes(logs["log_b"], scene_filter)] == [logs["log_b"][s + 3]["token"] for s in (0, 2)]
+
+
+def test_quaternion_yaw_and_relative_poses():
+    yaw = np.array([-3.1, -1.0, 0.0, 0.5, 3.0])
+    q = np.stack([np.cos(yaw / 2), np.zeros(5), np.zeros(5), np.sin(yaw / 2)], axis=-1)
+    np.testing.assert_allclose(yaw_from_quaternion(q), yaw, atol=1e-15)
+    np.testing.assert_allclose(yaw_from_quaternion(3.0 * q), yaw, atol=1e-15)  # normalised like pyquaternion
+    origin = np.array([10.0, 5.0, np.pi / 2])
+    np.testing.assert_allclose(relative_poses(origin, np.array([[10.0, 7.0, np.pi / 2 + 0.1]])), [[2.0, 0.0, 0.1]], atol=1e-12)
+
+
+@pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
+def test_convert_navsim_end_to_end(tmp_path):
+    logs = _make_dataset(tmp_path)
+    args = _args(tmp_path)
+    assert navsim_cli.main(args) == 0
+    out = tmp_path / "out" / "navmini"
+    report = json.loads((out / "report.json").read_text())
+    assert report["logs"] == 2 and report["logs_listed_but_missing"] == ["log_missing"]
+    assert report["scenes"] == report["samples"] == 8  # 6 of log_a, 2 of log_b (one token not in the split)
+    assert report["samples_with_scene"] == 2 and report["samples_without_scene"] == 6
+    assert report["parquet"] == {"sft": 8, "rl": 2}
+
+    samples = {s["sample_id"]: s for s in map(json.loads, (out / "samples.jsonl").read_text().splitlines())}
+    for name, start in (("log_a", 0), ("log_a", 6), ("log_b", 0), ("log_b", 2)):
+        current = start + 3
+        token = logs[name][current]["token"]
+        sample = samples[token]
+        motion = MOTIONS[name]
+        local = motion.poses(0.5 * np.arange(FRAMES[name]))
+        expected = relative_poses(local[current], local)
+        np.testing.assert_allclose(sample["past_poses"], expected[current - 3 : current], atol=1e-8)
+        np.testing.assert_allclose(sample["future_poses"], expected[current + 1 : current + 9], atol=1e-8)
+        assert np.asarray(sample["future_poses"]).shape == (8, 3)
+        velocity, acceleration = motion.velocity_acceleration(np.array([0.5 * current]))
+        heading = local[current, 2]
+        rotation = np.array([[np.cos(heading), np.sin(heading)], [-np.sin(heading), np.cos(heading)]])
+        np.testing.assert_allclose(sample["velocity"], rotation @ velocity[0], atol=1e-9)
+        np.testing.assert_allclose(sample["acceleration"], rotation @ acceleration[0], atol=1e-9)
+        assert sample["command"] == ("left" if name == "log_a" else "right")
+        for slot, camera in (("front_left", "CAM_L0"), ("front", "CAM_F0"), ("front_right", "CAM_R0")):
+            data_path = logs[name][current]["cams"][camera]["data_path"]
+            assert Path(sample["images"][slot]["path"]) == (tmp_path / "sensor_blobs" / data_path).resolve()
+    for name, (index, token) in CACHE_TOKENS.items():
+        assert samples[token]["scene"] == {"scene_token": token, "scene_store": str((out / "scenes.store").resolve()), "scene_path": None}
+    assert sum(s["scene"] is None for s in samples.values()) == 6
+    assert len((out / "samples_without_scene.txt").read_text().split()) == 6
+
+    store = SceneStore(out / "scenes.store")
+    assert sorted(store.tokens()) == sorted(t for _, t in CACHE_TOKENS.values())
+    for token in store.tokens():
+        cache_file = next(CACHE.glob(f"*/unknown/{token}/metric_cache.pkl"))
+        assert store.get(token).to_dict() == read_metric_cache(cache_file).to_dict()
+
+    import pyarrow.parquet as pq
+
+    rl = pq.read_table(out / "rl-00000.parquet").to_pylist()
+    assert sorted(r["extra_info"]["scene_token"] for r in rl) == sorted(t for _, t in CACHE_TOKENS.values())
+    assert all(r["extra_info"]["scene_store"] == str((out / "scenes.store").resolve()) for r in rl)
+
+    assert navsim_cli.main(args) == 0  # resume: nothing to redo
+    assert json.loads((out / "report.json").read_text())["logs_converted_now"] == 0
+
+
+@pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
+def test_copy_images_makes_a_self_contained_folder(tmp_path):
+    _make_dataset(tmp_path)
+    assert navsim_cli.main(_args(tmp_path, copy_images=True, no_parquet=True, name="copied")) == 0
+    out = tmp_path / "out" / "copied"
+    for sample in map(json.loads, (out / "samples.jsonl").read_text().splitlines()):
+        for image in sample["images"].values():
+            assert Path(image["path"]).is_relative_to(out.resolve()) and Path(image["path"]).is_file()
+
+
+class _Evil:
+    def __reduce__(self):
+        import subprocess
+
+        return (subprocess.call, (["true"],))
+
+
+def test_log_with_a_disallowed_class_is_refused(tmp_path, capsys):
+    logs = _make_dataset(tmp_path)
+    bad = tmp_path / "navsim_logs" / "log_b.pkl"
+    frames = logs["log_b"]
+    frames[0]["anns"]["gt_names"] = _Evil()
+    bad.write_bytes(pickle.dumps(frames))
+    with pytest.raises(DisallowedPickleError, match=r"log_b\.pkl: the pickle references subprocess\.call"):
+        load_log(bad)
+    assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True)) == 1
+    assert "subprocess.call, which is not allowed" in capsys.readouterr().err
+    assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True, skip_corrupt=True, name="skip")) == 0
+    report = json.loads((tmp_path / "out" / "skip" / "report.json").read_text())
+    assert report["skipped"]["unreadable_log"] == 1 and report["samples"] == 6
