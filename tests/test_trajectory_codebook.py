@@ -302,3 +302,18 @@ def test_shipped_codebooks_rebuild_bit_for_bit(tmp_path) -> None:
     for vocab_size in (512, 2048):
         rebuilt = build_shipped(vocab_size, progress=False).save(tmp_path / f"{vocab_size}.npz")
         assert rebuilt.read_bytes() == shipped_codebook_path(vocab_size).read_bytes()
+
+
+def test_build_codebook_command_from_npz(tmp_path, small_logs: np.ndarray) -> None:
+    from nord_verl.cli import main
+
+    np.savez(tmp_path / "logs.npz", poses_10hz=small_logs[:500])
+    output = tmp_path / "cb.npz"
+    argv = ["build-codebook", "--input", str(tmp_path / "logs.npz"), "--output", str(output), "--vocab-size", "64", "--no-progress"]
+    assert main(argv) == 0
+    codebook = KDiscCodebook.load(output)
+    assert codebook.vocab_size == 64 and codebook.metadata["n_segments"] == 500 * 16
+    ragged = {f"log_{i}": small_logs[i, : 20 + 10 * i] for i in range(5)}  # [T, 3] arrays of different lengths
+    np.savez(tmp_path / "ragged.npz", **ragged)
+    assert main(["build-codebook", "--input", str(tmp_path / "ragged.npz"), "--output", str(output), "--vocab-size", "8", "--epsilon", "0.05", "--no-progress"]) == 0
+    assert KDiscCodebook.load(output).metadata["n_segments"] == sum((20 + 10 * i - 1) // 5 for i in range(5))

@@ -16,7 +16,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--default",
         action="store_true",
         help="rebuild the codebook shipped in nord_verl/assets from its seeded synthetic recipe "
-        "(nord_verl/trajectory/shipped.py); writes the same bytes as the shipped file",
+        "(nord_verl/trajectory/shipped.py); writes the same bytes as the shipped file; "
+        "the recipe fixes epsilon, seed and data, so --epsilon/--seed/--input-reference-point/--max-segments/"
+        "--description are ignored",
     )
     source.add_argument(
         "--input",
