@@ -267,3 +267,32 @@ def test_navsim_wrong_token_or_store_entry_is_a_loud_error(tmp_path):
         navsim_driving_scores(np.zeros((1, 40, 3)), None, {"scene_store": str(store), "scene_token": "missing"})
     with pytest.raises(ValueError, match="poses_10hz must have shape \\[G, 40, 3\\]"):
         navsim_driving_scores(np.zeros((1, 50, 3)), None, {"scene_path": str(DATA / "scenes" / f"{token}.json")})
+
+
+# ------------------------------------------------------------------------- nord-verl score-navsim
+def test_score_navsim_cli_writes_rows_means_and_resumes(tmp_path, capsys):
+    from nord_verl.cli import main
+
+    groups = list(by_scene().items())[:3]
+    trajectories = tmp_path / "trajectories.jsonl"
+    lines = [{"token": token, "poses": [c["poses"] for c in group]} for token, group in groups]
+    lines.append({"token": groups[0][0], "poses": groups[0][1][0]["poses"]})  # a single [8, 3] candidate
+    lines.append({"token": "no_such_scene", "poses": groups[0][1][0]["poses"]})
+    trajectories.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    output = tmp_path / "out.jsonl"
+
+    assert main(["score-navsim", str(DATA / "scenes"), str(trajectories), "-o", str(output), "--quiet"]) == 1
+    rows = [json.loads(line) for line in output.read_text().splitlines()]
+    expected = [c for _, group in groups for c in group] + [groups[0][1][0]]
+    valid = [row for row in rows if row["valid"]]
+    assert [row["pdm_score"] for row in valid] == pytest.approx([c["score"] for c in expected], abs=1e-6)
+    invalid = [row for row in rows if not row["valid"]]
+    assert len(invalid) == 1 and "no_such_scene" in invalid[0]["error"] and invalid[0]["pdm_score"] is None
+    printed = capsys.readouterr().out
+    assert f"PDMS {np.mean([c['score'] for c in expected]):.4f}" in printed
+
+    output.write_text("".join(json.dumps(row) + "\n" for row in rows[: len(groups[0][1])]))  # as if interrupted
+    assert main(["score-navsim", str(DATA / "scenes"), str(trajectories), "-o", str(output), "--quiet", "--resume"]) == 1
+    assert [json.loads(line) for line in output.read_text().splitlines()] == rows
+    with pytest.raises(LookupError, match="no_such_scene"):
+        main(["score-navsim", str(DATA / "scenes"), str(trajectories), "-o", str(tmp_path / "o.csv"), "--quiet", "--strict"])
