@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from nord_verl.trajectory.box import EMBEDDING_TO_SUMMED_DISTANCE_LOWER, VehicleBox, summed_corner_distance
+from nord_verl.trajectory.tokens import MAX_VOCAB_SIZE
 
 _RADIUS_SLACK = 1.0 + 1e-9  # float rounding between embedding and corner distances
 
@@ -61,8 +62,8 @@ def kdisc_cluster(
 
     if not (isinstance(epsilon, (int, float)) and math.isfinite(epsilon) and epsilon > 0):
         raise ValueError(f"epsilon must be a positive number of metres, got {epsilon!r}")
-    if vocab_size < 1:
-        raise ValueError(f"vocab_size must be >= 1, got {vocab_size}")
+    if not 1 <= vocab_size <= MAX_VOCAB_SIZE:
+        raise ValueError(f"vocab_size must be in [1, {MAX_VOCAB_SIZE}] (4-digit TRAJ_dddd ids), got {vocab_size}")
     n_segments = segments.shape[0]
     if n_segments < vocab_size:
         raise ValueError(f"need at least vocab_size={vocab_size} segments to build a codebook, got {n_segments}")

@@ -38,7 +38,7 @@ def build_shipped(vocab_size: int, progress: bool = True) -> KDiscCodebook:
     if vocab_size not in SHIPPED_RECIPES:
         raise ValueError(f"shipped codebooks have vocab_size {sorted(SHIPPED_RECIPES)}, got {vocab_size}")
     recipe = SHIPPED_RECIPES[vocab_size]
-    logs = sample_mixture(recipe.n_trajectories, seed=recipe.data_seed, duration_s=recipe.duration_s)
+    logs = sample_mixture(recipe.n_trajectories, seed=recipe.data_seed, duration_s=recipe.duration_s, progress=progress)
     return KDiscCodebook.build(
         logs,
         vocab_size=vocab_size,

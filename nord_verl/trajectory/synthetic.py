@@ -215,8 +215,11 @@ def sample_mixture(
     mix: dict[str, float] | None = None,
     ranges: ManeuverRanges = DEFAULT_RANGES,
     chunk_size: int = 8192,
+    progress: bool = False,
 ) -> np.ndarray:
     """``n`` trajectories drawn from the kinds in proportion ``mix`` (default ``DEFAULT_MIX``), shuffled."""
+    from tqdm.auto import tqdm
+
     mix = dict(DEFAULT_MIX if mix is None else mix)
     unknown = set(mix) - set(KINDS)
     if unknown:
@@ -225,9 +228,11 @@ def sample_mixture(
     weights = np.array(list(mix.values()), dtype=np.float64)
     counts = rng.multinomial(n, weights / weights.sum())
     parts = []
-    for kind, count in zip(mix, counts):
-        for lo in range(0, int(count), chunk_size):
-            parts.append(sample_trajectories(kind, min(chunk_size, int(count) - lo), rng, duration_s, ranges))
+    with tqdm(total=n, desc="synthetic trajectories", unit="traj", disable=not progress) as bar:
+        for kind, count in zip(mix, counts):
+            for lo in range(0, int(count), chunk_size):
+                parts.append(sample_trajectories(kind, min(chunk_size, int(count) - lo), rng, duration_s, ranges))
+                bar.update(parts[-1].shape[0])
     poses = np.concatenate(parts)
     return poses[rng.permutation(n)]
 
