@@ -96,7 +96,8 @@ def test_rl_recipe_composes_and_converts(benchmark: str, algo: str) -> None:
     # Lengths fit 3 images at the prompt builder's pixel limit plus the answer and EOS.
     vision_tokens = 3 * (401408 // (28 * 28))
     assert cfg.data.max_prompt_length >= vision_tokens + 256
-    assert cfg.data.max_response_length >= paper["answer_tokens"] + 1
+    # N TRAJ tokens, N - 1 separating spaces and <|im_end|> (the SFT answer "TRAJ_0242 TRAJ_0150 ...").
+    assert cfg.data.max_response_length >= 2 * paper["answer_tokens"]
     assert cfg.data.image_key == "images"
 
     # nord_verl components are wired by name / package path, never by file path.

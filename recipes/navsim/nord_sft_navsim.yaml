@@ -40,7 +40,7 @@ data:
   # Token budget of a packed micro-batch: about 8 samples of ~2 k tokens.
   max_token_len_per_gpu: 16384
 
-  # Longest sample: 3 x 512 vision tokens + text + 9 answer tokens.
+  # Longest sample: 3 x 512 vision tokens + ~250 text tokens + 16 answer tokens (8 TRAJ, 7 spaces, <|im_end|>).
   max_length: 2304
 
   # Packed sequences without padding.

@@ -33,8 +33,8 @@ data:
   # 3 images x at most 512 vision tokens (401408 px / 28^2) + ~250 text tokens, rounded up.
   max_prompt_length: 2048
 
-  # 10 TRAJ tokens + <|im_end|>, with headroom so a malformed answer is seen (and scored 0), not cut.
-  max_response_length: 16
+  # 10 TRAJ tokens + 9 separating spaces + <|im_end|> = 20 tokens; headroom lets a malformed answer be scored 0, not cut.
+  max_response_length: 32
 
   # Prompts per RL step (paper: batch 256); each prompt gets rollout.n = 8 responses.
   train_batch_size: 256
@@ -86,7 +86,7 @@ actor_rollout_ref:
     # Pack micro-batches by token count instead of a fixed per-GPU count.
     use_dynamic_bsz: True
 
-    # Token budget of a packed micro-batch: about 8 x (2048 prompt + 16 response).
+    # Token budget of a packed micro-batch: about 8 x (2048 prompt + 32 response).
     ppo_max_token_len_per_gpu: 16384
 
     # One pass over each RL batch, as in Dr. GRPO.
@@ -167,7 +167,7 @@ actor_rollout_ref:
     # KV-cache share of GPU memory while colocated with the FSDP actor.
     gpu_memory_utilization: 0.5
 
-    # Tokens per vLLM scheduler step; about 4 prompts of 2064 tokens.
+    # Tokens per vLLM scheduler step; about 4 full prompts.
     max_num_batched_tokens: 8192
 
     # Concurrent sequences per vLLM engine.
@@ -223,7 +223,7 @@ reward:
   # compute_score of the NoRD reward (for `naive`; nord_traj computes the same reward from token ids).
   custom_reward_function:
     # r = (r_f + r_l + normalised RFS) / 1.5 for data_source waymo_e2e; rater labels come in ground_truth.
-    path: pkg://nord_verl.rewards.nord_reward
+    path: pkg://nord_verl.rewards.waymo_reward
 
     # Function name in that module.
     name: compute_score
