@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import importlib
+import importlib.util
 import json
 from pathlib import Path
 
@@ -19,7 +19,6 @@ from verl.experimental.reward_loop.reward_manager import get_reward_manager_cls
 from verl.experimental.reward_loop.reward_manager.registry import REWARD_MANAGER
 from verl.trainer.ppo.reward import load_reward_manager
 
-import nord_verl.rewards.manager as manager_module
 from nord_verl.model.tiny import build_tiny_tokenizer
 from nord_verl.rewards import nord_reward as nr
 from nord_verl.rewards.manager import NordTrajRewardManager, TrajTokenTable
@@ -157,16 +156,18 @@ def test_registered_in_the_current_reward_loop_registry():
     assert get_reward_manager_cls("nord_traj") is NordTrajRewardManager
 
 
-def test_second_import_is_a_no_op_and_a_foreign_name_holder_is_loud():
-    importlib.reload(manager_module)
+def _execute_manager_module_again() -> None:
+    """Run the module's code once more under its own name (as a reload would), leaving sys.modules alone."""
+    spec = importlib.util.find_spec("nord_verl.rewards.manager")
+    spec.loader.exec_module(importlib.util.module_from_spec(spec))
+
+
+def test_second_import_is_a_no_op_and_a_foreign_name_holder_is_loud(monkeypatch):
+    _execute_manager_module_again()
     assert REWARD_MANAGER["nord_traj"] is NordTrajRewardManager  # the first class stays registered
-    original = REWARD_MANAGER["nord_traj"]
-    try:
-        REWARD_MANAGER["nord_traj"] = type("Other", (), {})
-        with pytest.raises(ValueError, match="'nord_traj' is already taken"):
-            importlib.reload(manager_module)
-    finally:
-        REWARD_MANAGER["nord_traj"] = original
+    monkeypatch.setitem(REWARD_MANAGER, "nord_traj", type("Other", (), {}))
+    with pytest.raises(ValueError, match="'nord_traj' is already taken"):
+        _execute_manager_module_again()
 
 
 # ---------------------------------------------------------------- rewards from ids
