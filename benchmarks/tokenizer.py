@@ -27,7 +27,7 @@ from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
 
-from nord_verl.trajectory import KDiscCodebook, VehicleBox  # noqa: E402
+from nord_verl.trajectory import KDiscCodebook  # noqa: E402
 from nord_verl.trajectory.se2 import relative, shift_reference, wrap_angle  # noqa: E402
 from nord_verl.trajectory.shipped import SHIPPED_RECIPES  # noqa: E402
 from nord_verl.trajectory.synthetic import DEFAULT_RANGES, sample_mixture, sample_trajectories  # noqa: E402
@@ -117,7 +117,7 @@ def reference_point_ablation(n: int) -> None:
     recipe = SHIPPED_RECIPES[2048]
     logs = sample_mixture(recipe.n_trajectories, seed=recipe.data_seed, duration_s=recipe.duration_s)
     center_logs = shift_reference(logs, PACIFICA.rear_axle_to_center)
-    wrong = KDiscCodebook.build(center_logs, vocab_size=2048, epsilon=recipe.epsilon, box=VehicleBox.pacifica("center"), progress=False)
+    wrong = KDiscCodebook.build(center_logs, vocab_size=2048, epsilon=recipe.epsilon, reference_point="center", progress=False)
     right = KDiscCodebook.default(2048)
     print("\n## reference point: rear-axle turns (0.3-0.45 rad/s) encoded with a box-centre codebook; median / p90 ADE [cm]")
     for label, kind in (("left turn", "left_turn"), ("right turn", "right_turn")):

@@ -102,7 +102,8 @@ def test_codebook_from_box_centre_poses_fails_on_rear_axle_turns(small_logs: np.
     """Tokens learned from box-centre motion carry sideslip that rear-axle turns do not have."""
     rear = KDiscCodebook.build(small_logs, vocab_size=1024, epsilon=0.04, progress=False)
     center_logs = shift_reference(small_logs, PACIFICA.rear_axle_to_center)
-    center = KDiscCodebook.build(center_logs, vocab_size=1024, epsilon=0.04, box=VehicleBox.pacifica("center"), progress=False)
+    center = KDiscCodebook.build(center_logs, vocab_size=1024, epsilon=0.04, reference_point="center", progress=False)
+    assert center.reference_point == "center" and center.box == VehicleBox.pacifica("center")
     turns = sample_trajectories("left_turn", 200, seed=21)[:, 1:][:, 4::5]
     assert np.median(ade_2hz(center, turns)) > 1.8 * np.median(ade_2hz(rear, turns))  # measured 13.6 vs 6.1 cm
 

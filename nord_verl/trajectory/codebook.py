@@ -126,7 +126,8 @@ class KDiscCodebook:
         epsilon: float | None = None,
         seed: int = 0,
         box: VehicleBox | None = None,
-        input_reference_point: str = "rear_axle",
+        reference_point: str = "rear_axle",
+        input_reference_point: str | None = None,
         max_segments: int | None = None,
         description: str = "",
         progress: bool = True,
@@ -134,27 +135,32 @@ class KDiscCodebook:
         """Build a codebook from 10 Hz pose logs.
 
         ``trajectories_10hz``: an array [N, T, 3] or [T, 3], or an iterable of such arrays, of
-        (x, y, heading) poses in any world frame, 0.1 s apart. ``box`` is the vehicle box
-        relative to the codebook's reference point (default: the Pacifica about its rear
-        axle). If the logs track the box centre instead (``input_reference_point="center"``),
-        they are moved to the rear axle first: a codebook must use the same reference point as
-        the trajectories it encodes (box-centre tokens show ~0.2 m of sideslip on turns).
-        ``max_segments`` bounds memory by a seeded uniform subsample of the segments.
-        ``epsilon`` [m] defaults to ``DEFAULT_EPSILON[vocab_size]`` (0.035 m for 2048).
+        (x, y, heading) poses in any world frame, 0.1 s apart. ``reference_point`` is the body
+        point the codebook's poses refer to (the rear axle, as NAVSIM poses do); ``box`` is the
+        vehicle box relative to it (default: the Pacifica of ``nord_verl/vehicle.py``). Logs
+        that track another point (``input_reference_point="center"`` for box-centre poses) are
+        moved to ``reference_point`` first, with the Pacifica's rear-axle-to-centre offset: a
+        codebook must use the same reference point as the trajectories it encodes (box-centre
+        tokens show ~0.1-0.2 m of sideslip error on rear-axle turns). ``max_segments`` bounds
+        memory by a seeded uniform subsample of the segments. ``epsilon`` [m] defaults to
+        ``DEFAULT_EPSILON[vocab_size]`` (0.035 m for 2048, 0.1 m for 512), and otherwise to
+        0.035·sqrt(2048 / vocab_size) (discs tile a roughly 2-D set of end poses).
         """
         from nord_verl.trajectory.kdisc import kdisc_cluster
         from nord_verl.trajectory.segments import _as_trajectory_arrays, cut_segments
 
-        box = box or VehicleBox.pacifica("rear_axle")
+        input_reference_point = input_reference_point or reference_point
+        for name, value in (("reference_point", reference_point), ("input_reference_point", input_reference_point)):
+            if value not in REFERENCE_POINTS:
+                raise ValueError(f"{name} must be one of {REFERENCE_POINTS}, got {value!r}")
+        box = box or VehicleBox.pacifica(reference_point)
         if epsilon is None:
             epsilon = DEFAULT_EPSILON.get(vocab_size, DEFAULT_EPSILON[2048] * (2048 / vocab_size) ** 0.5)
-        if input_reference_point not in REFERENCE_POINTS:
-            raise ValueError(f"input_reference_point must be one of {REFERENCE_POINTS}, got {input_reference_point!r}")
-        reference_point = "rear_axle"
         logs = _as_trajectory_arrays(trajectories_10hz)
-        if input_reference_point == "center":
-            to_rear = -VehicleBox.pacifica("rear_axle").center_offset
-            logs = (shift_reference(block, to_rear) for block in logs)
+        if input_reference_point != reference_point:
+            offset = VehicleBox.pacifica("rear_axle").center_offset  # rear axle -> centre [m]
+            shift = offset if reference_point == "center" else -offset
+            logs = (shift_reference(block, shift) for block in logs)
         segments, stats = cut_segments(logs)
         n_all = segments.shape[0]
         if max_segments is not None and n_all > max_segments:
