@@ -62,7 +62,7 @@ class TrajTokenTable:
         size = len(tokenizer)
         traj_index = np.full(size, -1, dtype=np.int64)
         for piece, token_id in tokenizer.get_vocab().items():
-            if is_token_string(piece, MAX_VOCAB_SIZE) and token_id < size:
+            if piece.startswith(TOKEN_PREFIX) and is_token_string(piece, MAX_VOCAB_SIZE) and token_id < size:
                 traj_index[token_id] = int(piece[len(TOKEN_PREFIX) :])
         found = np.sort(traj_index[traj_index >= 0])
         if found.size == 0:
