@@ -158,3 +158,23 @@ def test_duplicate_ids_and_corrupt_images_are_errors(tmp_path, navsim_samples, p
     broken = make_sample("b", (jpeg_bytes((1, 1, 1)), b"not a jpeg", jpeg_bytes((1, 1, 1))))
     with pytest.raises(SampleError, match=r"'b': field 'images.front': unreadable image"):
         write_sft_parquet([broken], tmp_path / "bad2", prompt=prompt, writer=WriterConfig(**QUIET))
+
+
+def test_pre_resized_images_match_the_on_the_fly_resize(tmp_path, prompt):
+    from PIL import Image
+    from qwen_vl_utils import fetch_image
+
+    big = tmp_path / "big.jpg"
+    Image.new("RGB", (1280, 720), (90, 140, 30)).save(big, quality=95)
+    sample = make_sample("big", (str(big),) * 3)
+    (row,) = rows(write_rl_parquet([sample], tmp_path / "rl", prompt=prompt, writer=WriterConfig(pre_resize=True, **QUIET)).shards)
+    stored = tmp_path / "rl" / row["images"][0]["image"]
+    assert stored.parent.name == "images"
+    # smart_resize(720, 1280, 28, max 401408) = 448 x 840, on the fly and stored alike
+    assert Image.open(stored).size == (840, 448)
+    limits = {"min_pixels": 784, "max_pixels": 401408}
+    assert fetch_image({"image": str(stored), **limits}).size == fetch_image({"image": str(big), **limits}).size == (840, 448)
+    (inline,) = rows(
+        write_sft_parquet([sample], tmp_path / "b", prompt=prompt, writer=WriterConfig(pre_resize=True, image_mode="bytes", **QUIET)).shards
+    )
+    assert inline["images"][0]["bytes"] == stored.read_bytes()

@@ -16,6 +16,7 @@ from nord_verl.data.prompt import (  # noqa: E402
     PromptConfig,
     answer_text,
     build_messages,
+    encode_samples,
     get_codebook,
     inference_messages,
     past_token_ids,
@@ -210,3 +211,17 @@ def test_inference_messages_resolve_paths_and_decode_bytes(prompt, tmp_path):
     assert all(isinstance(item["image"], Image.Image) and item["max_pixels"] == 401408 for item in images)
     text = "".join(i["text"] if i["type"] == "text" else "<image>" for i in by_bytes[0]["content"])
     assert text == prompt_text(make_sample("b", (jpeg_bytes((9, 9, 9)),) * 3), prompt)
+
+
+def test_batched_encoding_equals_one_by_one(prompt):
+    samples = [
+        make_sample("a", PATHS, yaw_rate=0.2, command="left"),
+        make_sample("b", PATHS, benchmark="waymo_e2e", yaw_rate=-0.1),
+        make_sample("c", PATHS, speed=12.0),
+    ]
+    tokens = encode_samples(samples, prompt)
+    for sample, sample_tokens in zip(samples, tokens):
+        assert prompt_text(sample, prompt, tokens=sample_tokens) == prompt_text(sample, prompt)
+        assert answer_text(sample, prompt, tokens=sample_tokens) == answer_text(sample, prompt)
+    with pytest.raises(ValueError, match="tokens of sample 'a' given for sample 'b'"):
+        prompt_text(samples[1], prompt, tokens=tokens[0])

@@ -44,6 +44,7 @@ import os
 import re
 import tempfile
 from collections.abc import Callable, Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
@@ -53,7 +54,7 @@ import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
 from nord_verl.data.sample import CAMERAS, DrivingSample, NavsimSceneRef, SampleError
-from nord_verl.data.prompt import PromptConfig, answer_text, build_messages, get_codebook
+from nord_verl.data.prompt import PromptConfig, SampleTokens, answer_text, build_messages, encode_samples, get_codebook
 
 logger = logging.getLogger(__name__)
 
@@ -72,6 +73,10 @@ class WriterConfig:
     image_root: str | None = None  # base of relative image paths inside the samples; None = cwd
     images_subdir: str = "images"  # where JPEG bytes held by samples are written in the path modes
     image_check: str = "header"  # header: open each image header; decode: decode fully; none
+    pre_resize: bool = False  # store JPEGs already resized to the pixel limits (see resized_jpeg)
+    jpeg_quality: int = 95  # JPEG quality of pre-resized images
+    image_factor: int = 28  # [pixels] Qwen2.5-VL resize grid: patch 14 x spatial merge 2
+    workers: int = 4  # threads for image checks / resizing (PIL releases the GIL while decoding)
     progress: bool = True  # tqdm progress bar
 
     def __post_init__(self) -> None:
@@ -81,6 +86,10 @@ class WriterConfig:
             raise ValueError(f"WriterConfig.image_mode must be one of {IMAGE_MODES}, got {self.image_mode!r}")
         if self.image_check not in IMAGE_CHECKS:
             raise ValueError(f"WriterConfig.image_check must be one of {IMAGE_CHECKS}, got {self.image_check!r}")
+        if not isinstance(self.workers, int) or self.workers < 1:
+            raise ValueError(f"WriterConfig.workers must be a positive int, got {self.workers!r}")
+        if not 1 <= self.jpeg_quality <= 100:
+            raise ValueError(f"WriterConfig.jpeg_quality must be in [1, 100], got {self.jpeg_quality!r}")
 
 
 @dataclass
@@ -168,6 +177,28 @@ def check_image(source: str | os.PathLike | bytes, how: str, sample_id: str, fie
         raise SampleError(sample_id, field_name, problem)
 
 
+def resized_jpeg(source: str | os.PathLike | bytes, prompt: PromptConfig, factor: int = 28, quality: int = 95) -> bytes:
+    """The image resized exactly as qwen_vl_utils ``fetch_image`` resizes it, as JPEG bytes.
+
+    Stored this way, SFT, RL and evaluation decode a small image and their own resize is a
+    no-op (the size is already on the ``factor`` grid within the pixel limits); the image the
+    model sees differs from an on-the-fly resize only by the JPEG re-encoding.
+    """
+    from PIL import Image
+    from qwen_vl_utils import smart_resize
+
+    with Image.open(io.BytesIO(source) if isinstance(source, bytes) else source) as image:
+        image = image.convert("RGB")
+        height, width = smart_resize(
+            image.height, image.width, factor=factor, min_pixels=prompt.min_pixels, max_pixels=prompt.max_pixels
+        )
+        if (width, height) != image.size:
+            image = image.resize((width, height))
+        buffer = io.BytesIO()
+        image.save(buffer, format="JPEG", quality=quality)
+    return buffer.getvalue()
+
+
 class _ImageStore:
     """Turns the samples' images into verl image entries for one output directory."""
 
@@ -179,17 +210,19 @@ class _ImageStore:
     def entry(self, sample: DrivingSample, camera: str, image: str | bytes, prompt: PromptConfig) -> dict[str, Any]:
         field_name = f"images.{camera}"
         limits = {"min_pixels": prompt.min_pixels, "max_pixels": prompt.max_pixels}
-        if isinstance(image, bytes):
-            check_image(image, self.config.image_check, sample.sample_id, field_name)
-            if self.config.image_mode == "bytes":
-                return {"bytes": image, **limits}
+        source: Path | bytes = image if isinstance(image, bytes) else Path(image)
+        if isinstance(source, Path) and not source.is_absolute():
+            source = self.image_root / source
+        check_image(source, self.config.image_check, sample.sample_id, field_name)
+        if self.config.pre_resize:
+            source = resized_jpeg(source, prompt, self.config.image_factor, self.config.jpeg_quality)
+        if self.config.image_mode == "bytes":
+            return {"bytes": source if isinstance(source, bytes) else source.read_bytes(), **limits}
+        if isinstance(source, bytes):
             path = self.out_dir / self.config.images_subdir / f"{_safe_name(sample.sample_id)}_{camera}.jpg"
-            _atomic_write_bytes(path, image)
+            _atomic_write_bytes(path, source)
         else:
-            path = Path(image) if Path(image).is_absolute() else self.image_root / image
-            check_image(path, self.config.image_check, sample.sample_id, field_name)
-            if self.config.image_mode == "bytes":
-                return {"bytes": path.read_bytes(), **limits}
+            path = source
         if self.config.image_mode == "absolute":
             return {"image": str(path.resolve()), **limits}
         return {"image": os.path.relpath(path.resolve(), self.out_dir), **limits}
@@ -201,10 +234,16 @@ class _ImageStore:
 # ----------------------------------------------------------------------------- rows
 
 
-def sft_row(sample: DrivingSample, images: list[dict[str, Any]], prompt: PromptConfig, codebook=None) -> dict[str, Any]:
+def sft_row(
+    sample: DrivingSample,
+    images: list[dict[str, Any]],
+    prompt: PromptConfig,
+    codebook=None,
+    tokens: SampleTokens | None = None,
+) -> dict[str, Any]:
     """One SFT row; ``images`` are the stored image entries of the sample."""
-    messages, _ = build_messages(sample, prompt, codebook)
-    messages.append({"role": "assistant", "content": answer_text(sample, prompt, codebook)})
+    messages, _ = build_messages(sample, prompt, codebook, tokens)
+    messages.append({"role": "assistant", "content": answer_text(sample, prompt, codebook, tokens)})
     return {"sample_id": sample.sample_id, "data_source": sample.benchmark, "messages": messages, "images": images}
 
 
@@ -216,10 +255,11 @@ def rl_row(
     split: str,
     codebook=None,
     require_scene: bool = True,
+    tokens: SampleTokens | None = None,
 ) -> dict[str, Any]:
     """One RL / validation / evaluation row (see the module docstring for the fields)."""
-    messages, _ = build_messages(sample, prompt, codebook)
-    gt_tokens = None if sample.future_poses is None else answer_text(sample, prompt, codebook)
+    messages, _ = build_messages(sample, prompt, codebook, tokens)
+    gt_tokens = None if sample.future_poses is None else answer_text(sample, prompt, codebook, tokens)
     extra_info: dict[str, Any] = {"index": index, "split": split, "sample_id": sample.sample_id, "gt_tokens": gt_tokens}
     scene = sample.scene
     if scene is None and require_scene:
@@ -286,8 +326,9 @@ def _write_sharded(
     kind: str,
     settings: dict[str, Any],
     writer: WriterConfig,
-    make_row: Callable[[DrivingSample, list[dict[str, Any]], int], dict[str, Any]],
+    make_row: Callable[[DrivingSample, list[dict[str, Any]], int, SampleTokens], dict[str, Any]],
     prompt: PromptConfig,
+    codebook,
 ) -> WriteResult:
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -299,6 +340,8 @@ def _write_sharded(
     total = len(samples) if hasattr(samples, "__len__") else None
     iterator = iter(samples)
     bar = tqdm(total=total, desc=f"{kind} parquet {name}", unit="sample", disable=not writer.progress)
+    pool = ThreadPoolExecutor(writer.workers) if writer.workers > 1 else None
+    image_map = pool.map if pool is not None else map
     try:
         for shard_index in itertools.count():
             chunk = list(itertools.islice(iterator, writer.shard_size))
@@ -320,9 +363,11 @@ def _write_sharded(
                 )
             if existing != metadata:
                 first_index = shard_index * writer.shard_size
+                tokens = encode_samples(chunk, prompt, codebook)
+                images = list(image_map(lambda sample: store.entries(sample, prompt), chunk))
                 rows = [
-                    make_row(sample, store.entries(sample, prompt), first_index + offset)
-                    for offset, sample in enumerate(chunk)
+                    make_row(sample, sample_images, first_index + offset, sample_tokens)
+                    for offset, (sample, sample_images, sample_tokens) in enumerate(zip(chunk, images, tokens))
                 ]
                 _write_table(path, rows, metadata)
                 result.written += 1
@@ -333,6 +378,8 @@ def _write_sharded(
             bar.update(len(chunk))
     finally:
         bar.close()
+        if pool is not None:
+            pool.shutdown()
     stale = sorted(p for p in out.glob(f"{name}-*.parquet") if p not in set(result.shards))
     if stale:
         logger.warning("%s: %d shard(s) from an earlier, longer write are not part of this one: %s", out, len(stale), stale)
@@ -348,6 +395,7 @@ def _settings(writer: WriterConfig, prompt: PromptConfig, codebook, **extra: Any
     return {
         "shard_size": writer.shard_size,
         "image_mode": writer.image_mode,
+        "pre_resize": [writer.image_factor, writer.jpeg_quality] if writer.pre_resize else None,
         "prompt": prompt_settings,
         "codebook_hash": codebook.codebook_hash,
         **extra,
@@ -370,8 +418,9 @@ def write_sft_parquet(
         "sft",
         _settings(writer, prompt, codebook),
         writer,
-        lambda sample, images, index: sft_row(sample, images, prompt, codebook),
+        lambda sample, images, index, tokens: sft_row(sample, images, prompt, codebook, tokens),
         prompt,
+        codebook,
     )
 
 
@@ -398,8 +447,9 @@ def write_rl_parquet(
         "rl",
         _settings(writer, prompt, codebook, split=split, require_scene=require_scene),
         writer,
-        lambda sample, images, index: rl_row(sample, images, prompt, index, split, codebook, require_scene),
+        lambda sample, images, index, tokens: rl_row(sample, images, prompt, index, split, codebook, require_scene, tokens),
         prompt,
+        codebook,
     )
 
 
@@ -411,6 +461,7 @@ __all__ = [
     "image_problem",
     "hydra_list",
     "read_manifest",
+    "resized_jpeg",
     "rl_row",
     "sft_row",
     "write_rl_parquet",

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import functools
 import re
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -89,8 +90,8 @@ def get_codebook(config: PromptConfig):
     return _load_codebook(config.codebook_path, config.vocab_size)
 
 
-def past_token_ids(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> np.ndarray:
-    """``ids  # [P]`` of the past chain ending at the current pose (see the module docstring)."""
+def _past_chain(sample: DrivingSample) -> np.ndarray:
+    """``poses  # [P, 3]``: the last P past poses and the current one, in the oldest one's frame."""
     n_past = HORIZONS[sample.benchmark].past_tokens
     past = sample.past_poses  # [H, 3]
     if past.shape[0] < n_past:
@@ -101,25 +102,78 @@ def past_token_ids(sample: DrivingSample, config: PromptConfig = PromptConfig(),
             f"got {past.shape[0]}",
         )
     chain = np.concatenate([past[-n_past:], np.zeros((1, 3))], axis=0)  # [P + 1, 3], oldest first
-    in_oldest_frame = relative(chain[0], chain[1:])  # [P, 3]
-    codebook = get_codebook(config) if codebook is None else codebook
-    return np.asarray(codebook.encode(in_oldest_frame[None]))[0]
+    return relative(chain[0], chain[1:])
 
 
-def future_token_ids(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> np.ndarray:
-    """``ids  # [N]`` of the ground-truth future (N = 8 NAVSIM, 10 WaymoE2E)."""
+def _future_window(sample: DrivingSample, required: bool) -> np.ndarray | None:
+    """``poses  # [N, 3]``: the ground-truth future the answer encodes (``None`` if unknown)."""
     n_future = HORIZONS[sample.benchmark].future_tokens
     future = sample.future_poses
     if future is None:
-        raise SampleError(sample.sample_id, "future_poses", "is missing; the answer needs the ground-truth future")
+        if required:
+            raise SampleError(sample.sample_id, "future_poses", "is missing; the answer needs the ground-truth future")
+        return None
     if future.shape[0] < n_future:
         raise SampleError(
             sample.sample_id,
             "future_poses",
             f"{sample.benchmark} answers need {n_future} future poses at 2 Hz, got {future.shape[0]}",
         )
+    return future[:n_future]
+
+
+@dataclass(frozen=True, eq=False)
+class SampleTokens:
+    """The trajectory tokens of one sample: ``past  # [P]`` and ``future  # [N]`` (``None`` if unknown)."""
+
+    sample_id: str
+    past: np.ndarray
+    future: np.ndarray | None
+
+
+def encode_samples(
+    samples: Sequence[DrivingSample], config: PromptConfig = PromptConfig(), codebook=None
+) -> list[SampleTokens]:
+    """Past and future tokens of many samples, with one batched ``encode`` per benchmark and kind.
+
+    Gives the same ids as encoding each sample alone (encoding is independent per row).
+    """
     codebook = get_codebook(config) if codebook is None else codebook
-    return np.asarray(codebook.encode(future[None, :n_future]))[0]
+    pasts: list[np.ndarray | None] = [None] * len(samples)
+    futures: list[np.ndarray | None] = [None] * len(samples)
+    for benchmark in HORIZONS:
+        rows = [i for i, s in enumerate(samples) if s.benchmark == benchmark]
+        if not rows:
+            continue
+        past_ids = np.asarray(codebook.encode(np.stack([_past_chain(samples[i]) for i in rows])))
+        for i, ids in zip(rows, past_ids):
+            pasts[i] = ids
+        windows = {i: _future_window(samples[i], required=False) for i in rows}
+        known = [i for i in rows if windows[i] is not None]
+        if known:
+            future_ids = np.asarray(codebook.encode(np.stack([windows[i] for i in known])))
+            for i, ids in zip(known, future_ids):
+                futures[i] = ids
+    return [SampleTokens(s.sample_id, p, f) for s, p, f in zip(samples, pasts, futures)]
+
+
+def past_token_ids(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> np.ndarray:
+    """``ids  # [P]`` of the past chain ending at the current pose (see the module docstring)."""
+    return encode_samples([sample], config, codebook)[0].past
+
+
+def future_token_ids(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> np.ndarray:
+    """``ids  # [N]`` of the ground-truth future (N = 8 NAVSIM, 10 WaymoE2E)."""
+    _future_window(sample, required=True)
+    return encode_samples([sample], config, codebook)[0].future
+
+
+def _tokens_of(sample: DrivingSample, config: PromptConfig, codebook, tokens: SampleTokens | None) -> SampleTokens:
+    if tokens is None:
+        return encode_samples([sample], config, codebook)[0]
+    if tokens.sample_id != sample.sample_id:
+        raise ValueError(f"tokens of sample {tokens.sample_id!r} given for sample {sample.sample_id!r}")
+    return tokens
 
 
 def _number(value: float) -> str:
@@ -127,10 +181,15 @@ def _number(value: float) -> str:
     return "0.00" if text == "-0.00" else text
 
 
-def prompt_text(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> str:
-    """The user turn as text, one ``<image>`` placeholder per camera in :data:`CAMERAS` order."""
+def prompt_text(
+    sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None, tokens: SampleTokens | None = None
+) -> str:
+    """The user turn as text, one ``<image>`` placeholder per camera in :data:`CAMERAS` order.
+
+    ``tokens`` (from :func:`encode_samples`) skips encoding; otherwise the sample is encoded here.
+    """
     horizon = HORIZONS[sample.benchmark]
-    past = format_tokens(past_token_ids(sample, config, codebook))
+    past = format_tokens(_tokens_of(sample, config, codebook, tokens).past)
     vx, vy = sample.velocity
     ax, ay = sample.acceleration
     lines = [f"{CAMERA_LABELS[camera]}: {IMAGE_PLACEHOLDER}" for camera in CAMERAS]
@@ -152,7 +211,7 @@ def image_entry(image: Any, config: PromptConfig) -> dict[str, Any]:
 
 
 def build_messages(
-    sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None
+    sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None, tokens: SampleTokens | None = None
 ) -> tuple[list[dict[str, str]], list[dict[str, Any]]]:
     """``(messages, images)`` in verl's parquet convention.
 
@@ -161,14 +220,17 @@ def build_messages(
     ``{"image": <the sample's path>}`` or ``{"bytes": <JPEG>}`` with ``min_pixels`` /
     ``max_pixels``. Image paths are the sample's own; the parquet writers rebase them.
     """
-    messages = [{"role": "user", "content": prompt_text(sample, config, codebook)}]
+    messages = [{"role": "user", "content": prompt_text(sample, config, codebook, tokens)}]
     images = [image_entry(image, config) for image in sample.images]
     return messages, images
 
 
-def answer_text(sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None) -> str:
+def answer_text(
+    sample: DrivingSample, config: PromptConfig = PromptConfig(), codebook=None, tokens: SampleTokens | None = None
+) -> str:
     """The assistant answer: the ground-truth future as ``"TRAJ_0242 TRAJ_0150 ..."``."""
-    return format_tokens(future_token_ids(sample, config, codebook))
+    _future_window(sample, required=True)
+    return format_tokens(_tokens_of(sample, config, codebook, tokens).future)
 
 
 def structured_messages(messages: list[dict[str, Any]], images: list[Any]) -> list[dict[str, Any]]:
@@ -235,7 +297,9 @@ __all__ = [
     "BenchmarkHorizon",
     "PromptConfig",
     "answer_text",
+    "SampleTokens",
     "build_messages",
+    "encode_samples",
     "future_token_ids",
     "get_codebook",
     "image_entry",
