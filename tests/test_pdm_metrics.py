@@ -260,3 +260,9 @@ def test_savgol_matches_scipy_and_is_batch_invariant():
         np.testing.assert_allclose(batch, savgol_filter(values, window, order, deriv=deriv, delta=delta, axis=-1), rtol=0, atol=1e-11)
         singles = np.concatenate([_savgol(values[i : i + 1], window, order, deriv, delta) for i in range(len(values))])
         np.testing.assert_array_equal(batch, singles)
+
+
+def test_tokens_containing_red_light_are_never_contacts():
+    scene = make_scene([track("red_light_77", 20.0, LANE_Y, kind="barrier", length=0.6, width=0.6)])
+    m = metrics(scene, drive(10.0))
+    assert m.nc[0] == 1.0 and m.ttc[0] == 1.0 and len(m.contacts.step) == 0

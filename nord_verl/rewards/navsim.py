@@ -33,7 +33,7 @@ from nord_verl.scenes import Scene
 POSES_PER_SEGMENT = 5  # 10 Hz poses per 0.5 s trajectory token
 NUM_SEGMENTS = 8  # NAVSIM: 8 tokens = 4 s
 METRIC_KEYS = ("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
-SCENE_CACHE_SIZE = 4096  # scene JSON files kept per process
+SCENE_CACHE_SIZE = 512  # scene JSON files kept per process, with their scorer geometry
 
 
 class SceneNotFoundError(LookupError):

@@ -45,6 +45,8 @@ DRIVABLE_LAYERS = frozenset({"roadblock", "intersection", "carpark_area"})  # §
 LANE_LAYERS = frozenset({"lane", "lane_connector"})
 # nuPlan AGENT_TYPES (vehicle, pedestrian, bicycle, ego): an at-fault hit costs NC 0 instead of 0.5 (§8.1)
 AGENT_TYPE_NAMES = frozenset({"vehicle", "pedestrian", "bicycle"})
+# NC and TTC skip every observation token containing this (red-light polygons; none in v1.1 caches, §3)
+RED_LIGHT_TOKEN = "red_light"
 
 
 def ego_coords(states: np.ndarray) -> np.ndarray:
@@ -98,6 +100,7 @@ class SceneGeometry:
     object_centroids: np.ndarray  # [N, 51, 2] shapely centroids of the polygons
     object_is_agent_type: np.ndarray  # [N] bool: vehicle / pedestrian / bicycle
     object_is_stopped: np.ndarray  # [N] bool: static class, or first-appearance speed at or below the threshold
+    object_is_red_light: np.ndarray  # [N] bool: token contains RED_LIGHT_TOKEN, never a contact
     object_tokens: tuple[str, ...]
     centerline: shapely.LineString  # x, y of the route centerline, in order
 
@@ -126,6 +129,7 @@ class SceneGeometry:
             object_centroids=centroids,
             object_is_agent_type=np.array([t in AGENT_TYPE_NAMES for t in scene.object_types], dtype=bool),
             object_is_stopped=~scene.object_is_agent | (speed_first <= config.track_stopped_speed_threshold),
+            object_is_red_light=np.array([RED_LIGHT_TOKEN in token for token in scene.object_tokens], dtype=bool),
             object_tokens=scene.object_tokens,
             centerline=shapely.linestrings(scene.centerline[:, :2]),
         )
@@ -166,6 +170,7 @@ def contacts(
 
     rings: ``[G, T, K, 5, 2]`` closed ego rings; frames: ``[T, K]`` observation frame of each
     ring. Returns the index arrays ``(g, t, k, n)`` of the hits and the object polygons hit.
+    Objects whose token contains "red_light" are skipped, as the official loops do.
     A bounds pre-filter (exact: intersecting polygons have overlapping bounds) stands in for
     the official per-frame STRtree.
     """
@@ -178,6 +183,7 @@ def contacts(
         & (ego[..., 1] <= obj[..., 3])
         & (ego[..., 3] >= obj[..., 1])
     )  # [G, T, K, N]; NaN bounds (absent objects) compare False
+    overlap &= ~geometry.object_is_red_light
     g, t, k, n = np.nonzero(overlap)
     object_polygons = geometry.object_polygons[n, frames[t, k]]
     hit = shapely.intersects(shapely.polygons(rings[g, t, k]), object_polygons)
