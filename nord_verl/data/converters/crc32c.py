@@ -2,11 +2,12 @@
 
 TFRecord stores ``masked_crc32c`` of the 8 length bytes and of the payload
 (specs/rfs.md §7.3). A WOD-E2E frame is ~2.3 MB, so a byte-at-a-time Python loop
-(~5 s per frame) is out of the question. The numpy path cuts the message into
-lanes of ``LANE_BYTES`` bytes, runs a slicing-by-4 table CRC over all lanes at
-once, and joins the lane CRCs with the GF(2)-linear "append k zero bytes"
-operator in a binary tree. If the ``google-crc32c`` or ``crc32c`` package is
-installed it is used instead (same numbers, C speed); neither is required.
+(~0.5 s per frame) is out of the question. The numpy path cuts the message into
+equal lanes, runs a table CRC over all lanes at once (4 bytes per step through two
+65536-entry tables, i.e. slicing-by-4 with the byte tables merged pairwise), and
+joins the lane CRCs with the GF(2)-linear "append k zero bytes" operator in a
+binary tree. If the ``google-crc32c`` or ``crc32c`` package is installed it is
+used instead (same numbers, C speed); neither is required.
 """
 
 from __future__ import annotations
@@ -17,7 +18,9 @@ import numpy as np
 
 POLYNOMIAL_REFLECTED = 0x82F63B78  # CRC-32C (iSCSI, RFC 3720), bit-reflected
 MASK_DELTA = 0xA282EAD8  # TFRecord / LevelDB checksum masking constant
-LANE_BYTES = 64  # bytes per lane of the vectorised path (multiple of 4)
+MIN_LANE_BYTES = 64  # bytes per lane of the vectorised path: a power of two >= 4 ...
+MAX_LANE_BYTES = 256  # ... growing with the message so that there are at most ~TARGET_LANES lanes
+TARGET_LANES = 65536
 SCALAR_MAX_BYTES = 512  # below this the plain table loop is faster than numpy
 
 
@@ -41,6 +44,10 @@ def _slicing_tables() -> np.ndarray:
 
 TABLES = _slicing_tables()  # [4, 256] uint32
 _T0_LIST = [int(v) for v in TABLES[0]]
+_LOW16 = np.arange(1 << 16, dtype=np.uint32)
+# The slicing-by-4 step T3[b0] ^ T2[b1] ^ T1[b2] ^ T0[b3], with pairs of byte tables merged.
+TABLE_LOW16 = TABLES[3][_LOW16 & 0xFF] ^ TABLES[2][_LOW16 >> 8]  # [65536] uint32, bytes 0-1 of the register
+TABLE_HIGH16 = TABLES[1][_LOW16 & 0xFF] ^ TABLES[0][_LOW16 >> 8]  # [65536] uint32, bytes 2-3
 
 
 def _apply_operator(op_tables: np.ndarray, x: np.ndarray) -> np.ndarray:
@@ -83,25 +90,38 @@ def _crc32c_scalar(data: bytes | memoryview) -> int:
     return crc ^ 0xFFFFFFFF
 
 
+def _lane_bytes(n: int) -> int:
+    lane = MIN_LANE_BYTES
+    while lane < MAX_LANE_BYTES and n > lane * TARGET_LANES:
+        lane *= 2
+    return lane
+
+
 def _crc32c_numpy(data: bytes | memoryview) -> int:
     n = len(data)
-    lanes = -(-n // LANE_BYTES)
-    pad = lanes * LANE_BYTES - n
-    buf = np.zeros(lanes * LANE_BYTES, dtype=np.uint8)
+    lane_bytes = _lane_bytes(n)
+    lanes = -(-n // lane_bytes)
+    pad = lanes * lane_bytes - n
+    buf = np.zeros(lanes * lane_bytes, dtype=np.uint8)
     buf[pad:] = np.frombuffer(data, dtype=np.uint8)
     # The 0xFFFFFFFF initial register equals XOR-ing it into the first 4 message bytes
     # (reflected CRC); leading zero padding leaves a zero register unchanged.
     buf[pad : pad + 4] ^= 0xFF
-    words = buf.view("<u4").reshape(lanes, LANE_BYTES // 4).T.copy()  # [LANE_BYTES/4, lanes]
-    t0, t1, t2, t3 = TABLES
+    words = buf.view("<u4").reshape(lanes, lane_bytes // 4).T.copy()  # [lane_bytes / 4, lanes]
     crc = np.zeros(lanes, dtype=np.uint32)
-    for word in words:
-        crc ^= word
-        crc = t3[crc & 0xFF] ^ t2[(crc >> 8) & 0xFF] ^ t1[(crc >> 16) & 0xFF] ^ t0[crc >> 24]
+    index = np.empty(lanes, dtype=np.uint32)
+    low = np.empty(lanes, dtype=np.uint32)
+    for word in words:  # in-place ufuncs: this loop is the hot path
+        np.bitwise_xor(crc, word, out=crc)
+        np.bitwise_and(crc, 0xFFFF, out=index)
+        np.take(TABLE_LOW16, index, out=low)
+        np.right_shift(crc, 16, out=index)
+        np.take(TABLE_HIGH16, index, out=crc)
+        np.bitwise_xor(crc, low, out=crc)
     # Join lanes pairwise: crc(A || B) = Z^len(B)(crc(A)) ^ crc(B); zero lanes in front are free.
     width = 1 << max(lanes - 1, 0).bit_length()
     crc = np.concatenate([np.zeros(width - lanes, dtype=np.uint32), crc])
-    span = LANE_BYTES
+    span = lane_bytes
     while crc.size > 1:
         crc = _apply_operator(_zeros_operator(span), crc[0::2]) ^ crc[1::2]
         span *= 2

@@ -66,28 +66,37 @@ class ArcMotion:
         return velocity, acceleration
 
 
-def solid_jpeg(color: tuple[int, int, int], size: tuple[int, int] = (64, 48), noise_seed: int | None = None) -> bytes:
-    """A JPEG of one colour (plus noise when ``noise_seed`` is given, to reach realistic file sizes)."""
+def _encode_jpeg(pixels: np.ndarray) -> bytes:
     from PIL import Image
 
-    width, height = size
-    pixels = np.empty((height, width, 3), dtype=np.uint8)
-    pixels[:] = color
-    if noise_seed is not None:
-        noise = np.random.default_rng(noise_seed).integers(-40, 40, size=pixels.shape)
-        pixels = np.clip(pixels.astype(np.int16) + noise, 0, 255).astype(np.uint8)
     buffer = io.BytesIO()
     Image.fromarray(pixels).save(buffer, format="JPEG", quality=90)
     return buffer.getvalue()
 
 
-def camera_jpegs(size: tuple[int, int] = (64, 48), noise: bool = False) -> dict[CameraName, bytes]:
-    """One distinct JPEG per camera (colour = camera id), reusable across frames."""
-    return {
-        name: solid_jpeg((30 * int(name), 255 - 25 * int(name), 90), size, noise_seed=int(name) if noise else None)
-        for name in CameraName
-        if name != CameraName.UNKNOWN
-    }
+def solid_jpeg(color: tuple[int, int, int], size: tuple[int, int] = (64, 48)) -> bytes:
+    """A small JPEG of one colour (W x H ``size``)."""
+    width, height = size
+    pixels = np.empty((height, width, 3), dtype=np.uint8)
+    pixels[:] = color
+    return _encode_jpeg(pixels)
+
+
+def textured_jpeg(size: tuple[int, int] = WAYMO_IMAGE_SIZE, seed: int = 0, noise: int = 16) -> bytes:
+    """A gradient with pixel noise; at 972 x 1079 and ``noise=16`` about the size of a WOD-E2E front JPEG (~330 KB)."""
+    width, height = size
+    yy, xx = np.mgrid[0:height, 0:width]
+    base = np.stack([xx * 255 // width, yy * 255 // height, (xx + yy) * 128 // (width + height)], axis=-1)
+    jitter = np.random.default_rng(seed).integers(-noise, noise + 1, size=base.shape)
+    return _encode_jpeg(np.clip(base + jitter, 0, 255).astype(np.uint8))
+
+
+def camera_jpegs(size: tuple[int, int] = (64, 48), textured: bool = False) -> dict[CameraName, bytes]:
+    """One distinct JPEG per camera, reusable across frames (``textured``: realistic file sizes)."""
+    names = [n for n in CameraName if n != CameraName.UNKNOWN]
+    if textured:
+        return {name: textured_jpeg(size, seed=int(name)) for name in names}
+    return {name: solid_jpeg((30 * int(name), 255 - 25 * int(name), 90), size) for name in names}
 
 
 def _calibration(name: CameraName, size: tuple[int, int]) -> CameraCalibration:
