@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from nord_verl.trajectory.tokens import (
     TOKEN_PATTERN,
@@ -108,3 +110,30 @@ def test_is_token_string_is_exact() -> None:
 def test_pattern_group_holds_the_digits() -> None:
     match = TOKEN_PATTERN.search("go TRAJ_0042 now")
     assert match is not None and match.group(1) == "0042" and match.group(0) == "TRAJ_0042"
+
+
+def _reference_parse(text: str, vocab_size: int) -> list[int]:
+    """The DESIGN.md rule read literally, one position at a time."""
+    ids = []
+    for start in range(len(text)):
+        if not text.startswith("TRAJ_", start):
+            continue
+        digits = text[start + 5 : start + 9]
+        before = text[start - 1] if start else ""
+        after = text[start + 9] if start + 9 < len(text) else ""
+        if len(digits) == 4 and all(c in "0123456789" for c in digits):
+            if not (before.isalnum() or before == "_") and not after.isdecimal() and int(digits) < vocab_size:
+                ids.append(int(digits))
+    return ids
+
+
+@given(
+    st.lists(
+        st.sampled_from(["TRAJ_", "TRAJ_0", "TRAJ_20", "0", "4", "7", "٣", "x", "é", "_", " ", ".", "\n", "TRAJ", "_0"]),
+        max_size=30,
+    ).map("".join),
+    st.sampled_from([512, 2048]),
+)
+@settings(max_examples=400, deadline=None)
+def test_parse_matches_a_literal_reading_of_the_rule(text: str, vocab_size: int) -> None:
+    assert parse_tokens(text, vocab_size=vocab_size) == _reference_parse(text, vocab_size)
