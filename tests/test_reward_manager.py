@@ -349,6 +349,8 @@ def test_codebook_hash_recorded_by_the_checkpoint(tmp_path, codebook):
         load_reward_manager(_config(), wrong)
     right = _save_tokenizer(tmp_path / "b", token_strings(V), config={"nord_codebook_hash": codebook.codebook_hash})
     assert isinstance(load_reward_manager(_config(), right), NordTrajRewardManager)
+    with pytest.raises(ValueError, match=r"checkpoint '.*/a' records"):  # tokenizer elsewhere, model path checked
+        load_reward_manager(_config(tmp_path / "a"), right)
 
 
 def test_conflicting_reward_kwargs(tokenizer):

@@ -12,8 +12,9 @@ Reward kwargs, read from ``reward.reward_kwargs`` and ``reward.custom_reward_fun
 codebook of ``codebook_vocab_size``, 2048); any other key goes to the driving scorer.
 
 Setup errors raise at construction: a tokenizer without TRAJ tokens, TRAJ tokens that are not
-exactly ``TRAJ_0000 ... TRAJ_{V-1}`` for the codebook's V, or a checkpoint whose recorded
-codebook hash (``config.json`` key ``nord_codebook_hash``) differs from the codebook's.
+exactly ``TRAJ_0000 ... TRAJ_{V-1}`` for the codebook's V, or a checkpoint (the tokenizer's
+directory or ``actor_rollout_ref.model.path``) whose recorded codebook hash (``config.json``
+key ``nord_codebook_hash``) differs from the codebook's.
 
 verl imports this module in every process (through ``nord_verl.register``), so it imports only
 verl's reward-loop base and numpy at module level, and registering twice is a no-op.
@@ -133,7 +134,8 @@ def _reward_kwargs(config: Any) -> dict[str, Any]:
 
 
 def recorded_codebook_hash(model_dir: str | Path | None) -> str | None:
-    """The codebook hash a prepared checkpoint records in ``config.json``, if any."""
+    """The codebook hash a prepared checkpoint records in ``config.json``, if any
+    (``None`` also for a path that is not a local directory, e.g. ``hdfs://``)."""
     if not model_dir:
         return None
     config_file = Path(model_dir) / "config.json"
@@ -171,13 +173,15 @@ class NordTrajRewardManager(RewardManagerBase):
                 f"the codebook ({kwargs.get('codebook_path') or 'shipped default'}) has {self.codebook.vocab_size}; "
                 "set +reward.reward_kwargs.codebook_path to the codebook the checkpoint was prepared with"
             )
-        recorded = recorded_codebook_hash(getattr(tokenizer, "name_or_path", None))
-        if recorded is not None and recorded != self.codebook.codebook_hash:
-            raise ValueError(
-                f"checkpoint {tokenizer.name_or_path!r} records {CHECKPOINT_HASH_KEY}={recorded!r} but the "
-                f"reward codebook ({kwargs.get('codebook_path') or 'shipped default'}) has hash "
-                f"{self.codebook.codebook_hash!r}: the tokens would decode to other trajectories"
-            )
+        model_path = ((config.get("actor_rollout_ref", {}) or {}).get("model") or {}).get("path")
+        for checkpoint in dict.fromkeys([getattr(tokenizer, "name_or_path", None), model_path]):
+            recorded = recorded_codebook_hash(checkpoint)
+            if recorded is not None and recorded != self.codebook.codebook_hash:
+                raise ValueError(
+                    f"checkpoint {checkpoint!r} records {CHECKPOINT_HASH_KEY}={recorded!r} but the "
+                    f"reward codebook ({kwargs.get('codebook_path') or 'shipped default'}) has hash "
+                    f"{self.codebook.codebook_hash!r}: the tokens would decode to other trajectories"
+                )
         self.scorer_kwargs = {k: v for k, v in kwargs.items() if k not in _CODEBOOK_KWARGS}
         self._decode_one = lru_cache(maxsize=4096)(lambda i: tokenizer.decode([i], skip_special_tokens=True))
 
