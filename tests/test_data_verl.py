@@ -235,7 +235,7 @@ def test_missing_reward_reference_is_a_clear_error_naming_the_sample(world, tmp_
 
     table = pq.read_table(world["paths"]["rl"][0])
     rows = table.to_pylist()
-    rows[1]["extra_info"]["scene_store"] = None
+    rows[1]["extra_info"]["scene_token"] = None
     path = tmp_path / "rl" / "val-00000.parquet"
     path.parent.mkdir()
     pq.write_table(pa.Table.from_pylist(rows), path)
@@ -244,7 +244,7 @@ def test_missing_reward_reference_is_a_clear_error_naming_the_sample(world, tmp_
         (tmp_path / camera_dir).symlink_to(world["root"] / camera_dir)
     dataset = rl_dataset(world, files=[path])
     dataset[0]
-    with pytest.raises(DatasetRowError, match=r"sample 'nav_straight'.*extra_info.*scene_store / scene_path"):
+    with pytest.raises(DatasetRowError, match=r"sample 'nav_straight'.*'extra_info.scene_token': is missing"):
         dataset[1]
     assert len(rl_dataset(world, files=[path], **{"nord.require_reward_reference": False})[1]["raw_prompt"]) == 1
 

@@ -183,11 +183,11 @@ class _RowChecker:
         if source == "navsim":
             if not extra.get("scene_token"):
                 raise self.fail(example, "extra_info.scene_token", "is missing; the PDM reward needs the scene")
-            if (extra.get("scene_store") is None) == (extra.get("scene_path") is None):
+            if extra.get("scene_store") is not None and extra.get("scene_path") is not None:
                 raise self.fail(
                     example,
                     "extra_info",
-                    f"needs exactly one of scene_store / scene_path, got scene_store={extra.get('scene_store')!r}, "
+                    f"set scene_store or scene_path, not both: scene_store={extra.get('scene_store')!r}, "
                     f"scene_path={extra.get('scene_path')!r}",
                 )
             return

@@ -18,7 +18,8 @@ RL row (``RLHFDataset`` / :class:`nord_verl.data.dataset.NordDrivingDataset`)::
     extra_info   = {"index", "split", "sample_id", "gt_tokens", ...}
 
 NAVSIM: ``ground_truth`` is the scene token and ``extra_info`` carries ``scene_token``,
-``scene_store`` and ``scene_path`` (exactly one of the last two is non-null). WaymoE2E:
+``scene_store`` and ``scene_path`` (at most one of the last two is non-null; with neither, the
+reward looks the token up in the scene store it is configured with). WaymoE2E:
 ``ground_truth = {"rater_trajs", "rater_scores", "init_speed"}`` and ``extra_info`` carries
 ``scenario_cluster``. ``gt_tokens`` is the ground-truth answer string, or null where the future
 is unknown.

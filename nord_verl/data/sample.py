@@ -92,9 +92,10 @@ def _float_array(sample_id: str, name: str, value: Any, shape: tuple[int | None,
 class NavsimSceneRef:
     """Where the NAVSIM reward finds the scene of a sample.
 
-    Exactly one of ``scene_store`` (a scene store or metric-cache directory holding the scene
-    under ``scene_token``) and ``scene_path`` (one nord scene v1 JSON file) is set. Paths are
-    kept as given; a relative path is resolved by the reward's own configured root.
+    At most one of ``scene_store`` (a scene store holding the scene under ``scene_token``) and
+    ``scene_path`` (one nord scene v1 JSON file) is set. With neither, the reward finds the scene
+    by token in the store / directory it is configured with (``reward_kwargs``). Paths are kept
+    as given.
     """
 
     scene_token: str
@@ -104,13 +105,16 @@ class NavsimSceneRef:
     def check(self, sample_id: str) -> None:
         if not isinstance(self.scene_token, str) or not self.scene_token:
             raise SampleError(sample_id, "scene.scene_token", f"must be a non-empty string, got {self.scene_token!r}")
-        if (self.scene_store is None) == (self.scene_path is None):
+        if self.scene_store is not None and self.scene_path is not None:
             raise SampleError(
                 sample_id,
                 "scene",
-                f"exactly one of scene_store and scene_path must be set, got scene_store={self.scene_store!r}, "
-                f"scene_path={self.scene_path!r}",
+                f"set scene_store or scene_path, not both: scene_store={self.scene_store!r}, scene_path={self.scene_path!r}",
             )
+        for name in ("scene_store", "scene_path"):
+            value = getattr(self, name)
+            if value is not None and (not isinstance(value, str) or not value):
+                raise SampleError(sample_id, f"scene.{name}", f"must be a non-empty string or None, got {value!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"scene_token": self.scene_token, "scene_store": self.scene_store, "scene_path": self.scene_path}
