@@ -318,3 +318,58 @@ def test_resample_batched_and_bad_shapes():
     for bad in (np.zeros((40, 3)), np.zeros((50, 4)), np.zeros(50)):
         with pytest.raises(ValueError, match=r"poses_10hz must have shape \[\.\.\., 50, 2\|3\]"):
             resample_10hz_to_4hz(bad)
+
+
+# ---------------------------------------------------------------- against a step-by-step reading of specs/rfs.md §2.2
+
+
+def _reference_rfs(pred, rater_trajs, rater_scores, v0) -> float:
+    """specs/rfs.md §2.2 written out with loops, one rater and horizon at a time."""
+    trajs, scores = list(rater_trajs[:3]), list(rater_scores[:3])
+    while len(trajs) < 3:
+        trajs.append(trajs[-1])
+        scores.append(scores[-1])
+    trajs = [np.concatenate([t[:20], np.repeat(t[-1:], max(0, 20 - len(t)), axis=0)]) for t in trajs]
+    s = min(max(0.5 + 0.5 * (v0 - 1.4) / (11 - 1.4), 0.5), 1.0)
+    best = [0.0, 0.0]
+    r_all = np.zeros((3, 2))
+    for p, traj in enumerate(trajs):
+        direction = np.array([1.0, 0.0])
+        previous = np.zeros(2)
+        headings = []
+        for k in range(20):
+            segment = traj[k] - previous
+            if np.linalg.norm(segment) != 0:
+                direction = segment
+            headings.append(direction / np.linalg.norm(direction))
+            previous = traj[k]
+        for h, (k, base) in enumerate(((11, 1.0), (19, 1.8))):
+            u = headings[k]
+            e = pred[k] - traj[k]
+            d_lng, d_lat = abs(e @ u), abs(e @ np.array([-u[1], u[0]]))
+            r = max(d_lat / (s * base), d_lng / (s * base * 4.0))
+            r_all[p, h] = r
+            best[h] = max(best[h], scores[p] * 0.1 ** max(r - 1.0, 0.0))
+    raw = 0.5 * (best[0] + best[1])
+    inside = any(r_all[p, 0] <= 1 and r_all[p, 1] <= 1 for p in range(3))
+    return raw if inside else max(raw, 4.0)
+
+
+def test_random_frames_match_the_step_by_step_reading():
+    rng = np.random.default_rng(7)
+    for _ in range(300):
+        n_raters = int(rng.integers(1, 5))
+        trajs = []
+        for _ in range(n_raters):
+            length = int(rng.integers(7, 23))
+            speed = rng.uniform(0, 20) * (rng.random() > 0.15)  # some raters stand still
+            heading = np.cumsum(rng.normal(0, 0.05, length))
+            steps = 0.25 * speed * np.stack([np.cos(heading), np.sin(heading)], -1)
+            steps[rng.random(length) < 0.2] = 0.0  # stops in the middle: zero-length segments
+            trajs.append(np.cumsum(steps, axis=0))
+        scores = rng.uniform(0, 10, n_raters).round(2)
+        v0 = float(rng.uniform(0, 25) * (rng.random() > 0.1))
+        base = np.concatenate([trajs[0][:20], np.repeat(trajs[0][-1:], max(0, 20 - len(trajs[0])), axis=0)])
+        pred = base + rng.normal(0, rng.choice([0.1, 1.0, 4.0]), size=(20, 2))
+        got = rater_feedback_score(pred, trajs, scores, v0)
+        assert got == pytest.approx(_reference_rfs(pred, trajs, scores, v0), abs=1e-12)

@@ -7,7 +7,11 @@ Importing this package loads nothing heavy (no torch, no verl): the submodules a
 - :mod:`nord_verl.rewards.waymo`: ``waymo_driving_scores`` of decoded trajectories;
 - :mod:`nord_verl.rewards.nord_reward`: ``r = (r_f + r_l + r_d) / 1.5`` dispatching on
   ``data_source``, and verl's ``compute_score``;
+- :mod:`nord_verl.rewards.waymo_reward`, :mod:`nord_verl.rewards.navsim_reward`: ``compute_score``
+  of one benchmark, for ``reward.custom_reward_function.path=pkg://...``;
 - :mod:`nord_verl.rewards.manager`: the verl reward-loop manager ``nord_traj`` (imports verl).
+
+``pdm`` (the NAVSIM PDM score) and ``navsim`` (its reward adapter) live alongside.
 """
 
 from __future__ import annotations
