@@ -19,7 +19,6 @@ import shapely
 from nord_verl.rewards.pdm.config import PDMScorerConfig
 from nord_verl.rewards.pdm.simulation import StateIndex
 from nord_verl.scenes import Scene
-from nord_verl.scenes.scene import MAP_LAYERS, NUM_FRAMES
 from nord_verl.vehicle import PACIFICA
 
 
@@ -89,7 +88,7 @@ def ring_bounds(rings: np.ndarray) -> np.ndarray:
 class SceneGeometry:
     """Map and object geometry of one scene, prepared for vectorised queries."""
 
-    map_polygons: np.ndarray  # [M] prepared shapely Polygons, as scene.map_polygons
+    map_polygons: np.ndarray  # [M] scene.map_polygons, prepared
     map_bounds: np.ndarray  # [M, 4] xmin, ymin, xmax, ymax
     is_drivable: np.ndarray  # [M] bool: roadblock / intersection / carpark
     is_lane: np.ndarray  # [M] bool: lane / lane connector
@@ -97,7 +96,7 @@ class SceneGeometry:
     is_intersection: np.ndarray  # [M] bool
     object_polygons: np.ndarray  # [N, 51] shapely Polygons, None = absent
     object_bounds: np.ndarray  # [51, N, 4] frame-major bounds, NaN = absent
-    object_centroids: np.ndarray  # [N, 51, 2] shapely centroids of the polygons
+    object_centroids: np.ndarray  # [N, 51, 2] shapely centroids of the polygons, NaN = absent
     object_is_agent_type: np.ndarray  # [N] bool: vehicle / pedestrian / bicycle
     object_is_stopped: np.ndarray  # [N] bool: static class, or first-appearance speed at or below the threshold
     object_is_red_light: np.ndarray  # [N] bool: token contains RED_LIGHT_TOKEN, never a contact
@@ -115,8 +114,8 @@ class SceneGeometry:
         centroids = np.full(present.shape + (2,), np.nan)
         centroids[present] = shapely.get_coordinates(shapely.centroid(polygons[present]))
         speed_first = np.hypot(scene.object_velocity[:, 0], scene.object_velocity[:, 1])
-        map_polygons = scene.map_polygons.copy()
-        shapely.prepare(map_polygons)
+        map_polygons = scene.map_polygons
+        shapely.prepare(map_polygons)  # GEOS prepared geometries make contains_xy fast
         return cls(
             map_polygons=map_polygons,
             map_bounds=shapely.bounds(map_polygons).reshape(-1, 4),
@@ -175,7 +174,7 @@ def contacts(
     the official per-frame STRtree.
     """
     ego = ring_bounds(rings)  # [G, T, K, 4]
-    obj = geometry.object_bounds[np.clip(frames, 0, NUM_FRAMES - 1)]  # [T, K, N, 4]
+    obj = geometry.object_bounds[frames]  # [T, K, N, 4]
     ego = ego[..., None, :]  # [G, T, K, 1, 4]
     overlap = (
         (ego[..., 0] <= obj[..., 2])
