@@ -266,3 +266,128 @@ def test_tokens_containing_red_light_are_never_contacts():
     scene = make_scene([track("red_light_77", 20.0, LANE_Y, kind="barrier", length=0.6, width=0.6)])
     m = metrics(scene, drive(10.0))
     assert m.nc[0] == 1.0 and m.ttc[0] == 1.0 and len(m.contacts.step) == 0
+
+
+# ------------------------------------------------------------------------- vectorised == straightforward loops
+def _loop_metrics(scene: Scene, states: np.ndarray, config: PDMScorerConfig):
+    """NC, TTC, DAC and DDC by the official algorithm written as plain loops (STRtree per frame,
+    one contact at a time, ignore sets), to check the vectorised implementation."""
+    import shapely
+    from shapely import STRtree
+
+    from nord_verl.rewards.pdm.geometry import ego_coords
+
+    coords = ego_coords(states)  # [G, T, 5, 2]
+    G, T = states.shape[:2]
+    rings = coords.copy()
+    rings[:, :, 4] = rings[:, :, 0]
+    polygons = shapely.polygons(rings)
+    frames = []
+    for k in range(51):
+        present = np.flatnonzero(scene.object_present[:, k])
+        frames.append((present, STRtree(scene.object_polygons[present, k])))
+    drivable = [i for i, layer in enumerate(scene.map_layers) if layer in ("roadblock", "intersection", "carpark_area")]
+    lanes = [i for i, layer in enumerate(scene.map_layers) if layer in ("lane", "lane_connector")]
+    inside = np.array([[shapely.contains_xy(scene.map_polygons[m], *coords[g, t].T) for m in range(len(scene.map_ids))]
+                       for g in range(G) for t in range(T)]).reshape(G, T, -1, 5)  # [G, T, M, 5]
+    corners = inside[..., :4]
+    per_lane = corners[:, :, lanes].sum(-1)
+    multiple = ((per_lane > 0).sum(-1) > 1) & np.all(per_lane != 4, axis=-1)
+    off_road = (corners[:, :, drivable].sum(-2) > 0).sum(-1) < 4
+    trouble = multiple | off_road
+    speed = np.hypot(states[..., 3], states[..., 4])
+
+    on_route = [i for i in lanes if scene.map_ids[i] in scene.route_lane_ids]
+    oncoming = inside[:, :, on_route, 4].sum(-1) == 0
+    ddc = np.ones(G)
+    for g in range(G):
+        step = [0.0] + [float(np.linalg.norm(coords[g, t, 4] - coords[g, t - 1, 4])) * oncoming[g, t] for t in range(1, T)]
+        worst = max(sum(step[max(0, t - 10) : t + 1]) for t in range(T))
+        ddc[g] = 1.0 if worst < 2.0 else 0.5 if worst < 6.0 else 0.0
+
+    def bearing(g, t, point):
+        v = np.asarray(point) - states[g, t, :2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return float(np.arccos(np.dot([np.cos(states[g, t, 2]), np.sin(states[g, t, 2])], v / np.linalg.norm(v))))
+
+    nc = np.ones(G)
+    ignored = [set() for _ in range(G)]
+    for t in range(T):
+        present, tree = frames[t]
+        for g, j in zip(*tree.query(polygons[:, t], predicate="intersects")):
+            n = present[j]
+            if n in ignored[g]:
+                continue
+            obj = scene.object_polygons[n, t]
+            c = shapely.centroid(obj)
+            stopped_track = not scene.object_is_agent[n] or np.hypot(*scene.object_velocity[n]) <= config.track_stopped_speed_threshold
+            if speed[g, t] <= config.ego_stopped_speed_threshold:
+                kind = "stopped_ego"
+            elif stopped_track:
+                kind = "stopped_track"
+            elif bearing(g, t, (c.x, c.y)) > np.deg2rad(config.agent_behind_angle):
+                kind = "rear"
+            elif shapely.LineString([coords[g, t, 0], coords[g, t, 3]]).intersects(obj):
+                kind = "front"
+            else:
+                kind = "lateral"
+            if kind in ("front", "stopped_track") or (kind == "lateral" and trouble[g, t]):
+                nc[g] = min(nc[g], 0.0 if scene.object_types[n] in ("vehicle", "pedestrian", "bicycle") else 0.5)
+            else:
+                ignored[g].add(n)
+
+    ttc = np.ones(G)
+    ignored = [set() for _ in range(G)]
+    intersections = [scene.map_polygons[i] for i, layer in enumerate(scene.map_layers) if layer == "intersection"]
+    for t in range(T):
+        for step in config.ttc_projection_steps:
+            present, tree = frames[t + step]
+            shift = speed[:, t, None, None] * step * config.interval * np.stack([np.cos(states[:, t, 2]), np.sin(states[:, t, 2])], -1)[:, None]
+            for g, j in zip(*tree.query(shapely.polygons(rings[:, t] + shift), predicate="intersects")):
+                n = present[j]
+                if n in ignored[g] or speed[g, t] < config.stopped_speed_threshold:
+                    continue
+                c = shapely.centroid(scene.object_polygons[n, t + step])
+                angle = bearing(g, t, (c.x, c.y))
+                in_intersection = any(shapely.contains_xy(p, *states[g, t, :2]) for p in intersections)
+                if angle < np.deg2rad(config.agent_ahead_angle) or ((trouble[g, t] or in_intersection) and not angle > np.deg2rad(config.agent_behind_angle)):
+                    ttc[g] = 0.0
+                else:
+                    ignored[g].add(n)
+    return nc, ttc, np.where(off_road.any(-1), 0.0, 1.0), ddc
+
+
+def test_vectorised_metrics_equal_plain_loops_on_perturbed_public_candidates():
+    import json
+    from pathlib import Path
+
+    from nord_verl.rewards.pdm import simulate
+    from nord_verl.rewards.pdm.scorer import simulate_batch_on_scene
+
+    data = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pdm_public"
+    if not (data / "cases.jsonl").exists():
+        pytest.skip("reference data not available")
+    groups: dict[str, list] = {}
+    for line in (data / "cases.jsonl").read_text().splitlines():
+        case = json.loads(line)
+        groups.setdefault(case["token"], []).append(np.array(case["poses"]))
+    rng = np.random.default_rng(7)
+    config = PDMScorerConfig()
+    checked = 0
+    for token, poses in groups.items():
+        scene = Scene.from_json(data / "scenes" / f"{token}.json")
+        base = np.stack(poses)[rng.integers(0, len(poses), 6)]
+        scale = rng.uniform(0.6, 1.3, (6, 1, 1))
+        lateral = rng.normal(0.0, 1.0, (6, 1, 1)) * np.linspace(0.1, 1.0, 8)[None, :, None]
+        perturbed = base * np.concatenate([scale, np.ones((6, 1, 2))], axis=-1)
+        perturbed[..., 1:2] += lateral
+        states = simulate_batch_on_scene(scene, perturbed)
+        fast = evaluate_proposals(scene, states, config)
+        nc, ttc, dac, ddc = _loop_metrics(scene, states, config)
+        np.testing.assert_array_equal(fast.nc, nc, err_msg=token)
+        np.testing.assert_array_equal(fast.ttc, ttc, err_msg=token)
+        np.testing.assert_array_equal(fast.dac, dac, err_msg=token)
+        np.testing.assert_array_equal(fast.ddc, ddc, err_msg=token)
+        np.testing.assert_array_equal(simulate(scene, perturbed[0]), states[0])
+        checked += len(states)
+    assert checked == 6 * len(groups)
