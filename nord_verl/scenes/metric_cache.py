@@ -29,8 +29,17 @@ import numpy as np
 import shapely
 
 from nord_verl.scenes.safe_pickle import PickleRecord, safe_load
-from nord_verl.scenes.scene import MAP_LAYERS, NUM_FRAMES, OBJECT_TYPES, SCENE_FORMAT, Scene, SceneFormatError, box_corners
-from nord_verl.vehicle import PACIFICA
+from nord_verl.scenes.scene import (
+    DEFAULT_OBJECT_HEIGHT,
+    MAP_LAYERS,
+    NUM_FRAMES,
+    OBJECT_TYPES,
+    EgoState,
+    Scene,
+    SceneFormatError,
+    box_corners,
+)
+from nord_verl.vehicle import PACIFICA, VehicleParameters
 
 CACHE_FILE_NAME = "metric_cache.pkl"
 RECORD_MODULES = ("nuplan.", "navsim.")
@@ -58,15 +67,15 @@ def load_metric_cache(path: str | os.PathLike) -> PickleRecord:
     return cache
 
 
+def read_metric_cache(path: str | os.PathLike) -> Scene:
+    """Read one metric-cache file into a :class:`Scene` (map polygons kept as cached)."""
+    path = Path(path)
+    return _Converter(path).scene(load_metric_cache(path))
+
+
 def metric_cache_record(path: str | os.PathLike) -> dict[str, Any]:
     """Read one metric-cache file into a nord scene v1 record (a JSON-ready dict)."""
-    path = Path(path)
-    return _Converter(path).record(load_metric_cache(path))
-
-
-def read_metric_cache(path: str | os.PathLike) -> Scene:
-    """Read one metric-cache file into a validated :class:`Scene`."""
-    return Scene.from_dict(metric_cache_record(path), source=str(path))
+    return read_metric_cache(path).to_dict()
 
 
 def metric_cache_paths(cache_dir: str | os.PathLike) -> dict[str, Path]:
@@ -160,53 +169,71 @@ class _Converter:
         time_point = self.expect(self.field(ego, "_time_point", field), "TimePoint", field + "._time_point")
         return int(self.field(time_point, "time_us", field + "._time_point"))
 
-    def ego(self, ego_state: Any) -> dict[str, Any]:
+    def ego(self, ego_state: Any) -> EgoState:
         x, y, heading = self.rear_axle(ego_state, "ego_state")
         dynamic = self.expect(self.field(ego_state, "_dynamic_car_state", "ego_state"), "DynamicCarState", "ego_state._dynamic_car_state")
         vx, vy = self.vector2d(self.field(dynamic, "_rear_axle_velocity_2d", "ego_state._dynamic_car_state"), "ego_state.velocity")
         ax, ay = self.vector2d(
             self.field(dynamic, "_rear_axle_acceleration_2d", "ego_state._dynamic_car_state"), "ego_state.acceleration"
         )
-        return {"x": x, "y": y, "heading": heading, "vx": vx, "vy": vy, "ax": ax, "ay": ay, "time_us": self.time_us(ego_state, "ego_state")}
+        return EgoState(x, y, heading, vx, vy, ax, ay, time_us=self.time_us(ego_state, "ego_state"))
 
-    def vehicle(self, ego_state: PickleRecord) -> dict[str, float] | None:
+    def vehicle(self, ego_state: PickleRecord) -> VehicleParameters:
         footprint = self.field(ego_state, "_car_footprint", "ego_state")
         width, front, rear, wheel_base = self.vehicle_parameters(footprint, "ego_state._car_footprint")
         values = {"width": width, "front_length": front, "rear_length": rear, "wheel_base": wheel_base}
         if all(math.isclose(v, getattr(PACIFICA, k), abs_tol=1e-9) for k, v in values.items()):
-            return None
-        return values
+            return PACIFICA
+        return VehicleParameters(**values)
 
-    def pdm_closed(self, trajectory: Any) -> list[list[float]]:
+    def pdm_closed(self, trajectory: Any) -> np.ndarray:  # [51, 3]
         trajectory = self.expect(trajectory, "InterpolatedTrajectory", "trajectory")
         states = trajectory.arg(0)
         if len(states) != NUM_FRAMES:
             raise self.fail("trajectory", f"expected {NUM_FRAMES} ego states, got {len(states)}")
-        return [list(self.rear_axle(s, f"trajectory[{k}]")) for k, s in enumerate(states)]
+        return np.array([self.rear_axle(s, f"trajectory[{k}]") for k, s in enumerate(states)])
 
-    def objects(self, observation: Any) -> list[dict[str, Any]]:
+    def objects(self, observation: Any) -> tuple[list[str], list[str], np.ndarray, np.ndarray, np.ndarray]:
+        """Tokens, types, first-appearance velocity [N, 2], height [N] and boxes [N, 51, 5] (NaN = absent)."""
         observation = self.expect(observation, "PDMObservation", "observation")
         maps = self.field(observation, "_occupancy_maps", "observation")
         unique = self.field(observation, "_unique_objects", "observation")
         if len(maps) != NUM_FRAMES:
             raise self.fail("observation._occupancy_maps", f"expected {NUM_FRAMES} frames, got {len(maps)}")
-        boxes: dict[str, list[list[float] | None]] = {token: [None] * NUM_FRAMES for token in unique}
+        tokens = list(unique)
+        row = {token: i for i, token in enumerate(tokens)}
+        rows, frames, geometries = [], [], []
         for k, occupancy in enumerate(maps):
             field = f"observation._occupancy_maps[{k}]"
             occupancy = self.expect(occupancy, "PDMOccupancyMap", field)
-            tokens, geometries = list(occupancy.arg(0)), list(occupancy.arg(1))
-            if len(tokens) != len(geometries):
-                raise self.fail(field, f"{len(tokens)} tokens but {len(geometries)} polygons")
-            if not tokens:
-                continue
-            recovered = boxes_from_polygons(np.asarray(geometries, dtype=object), self.path, field)  # [n, 5]
-            for token, box in zip(tokens, recovered):
-                if token not in boxes:
+            frame_tokens, frame_geometries = list(occupancy.arg(0)), list(occupancy.arg(1))
+            if len(frame_tokens) != len(frame_geometries):
+                raise self.fail(field, f"{len(frame_tokens)} tokens but {len(frame_geometries)} polygons")
+            for token in frame_tokens:
+                if token not in row:
                     raise self.fail(field, f"track {token!r} is not in observation._unique_objects")
-                boxes[token][k] = box.tolist()
-        return [self.object_entry(token, unique[token], boxes[token]) for token in unique]
+                rows.append(row[token])
+            frames.extend([k] * len(frame_tokens))
+            geometries.extend(frame_geometries)
+        boxes = np.full((len(tokens), NUM_FRAMES, 5), np.nan)
+        if geometries:
+            boxes[rows, frames] = boxes_from_polygons(np.asarray(geometries, dtype=object), self.path, "observation._occupancy_maps")
+        types, velocity, height = [], np.zeros((len(tokens), 2)), np.full(len(tokens), DEFAULT_OBJECT_HEIGHT)
+        for i, token in enumerate(tokens):
+            object_type, velocity[i], object_height, exact = self.unique_object(token, unique[token])
+            types.append(object_type)
+            if object_height is not None:
+                height[i] = object_height
+            present = np.flatnonzero(~np.isnan(boxes[i, :, 0]))
+            if not present.size:
+                raise self.fail(f"observation._unique_objects[{token!r}]", "the track is in no occupancy map")
+            first = present[0]
+            # The exact first-appearance box (what the scorer's collision logic reads), if it is the cached polygon's box.
+            if np.abs(box_corners(exact) - box_corners(boxes[i, first])).max() <= BOX_TOLERANCE:
+                boxes[i, first] = exact
+        return tokens, types, velocity, height, boxes
 
-    def object_entry(self, token: str, obj: Any, frames: list[list[float] | None]) -> dict[str, Any]:
+    def unique_object(self, token: str, obj: Any) -> tuple[str, tuple[float, float], float | None, np.ndarray]:
         field = f"observation._unique_objects[{token!r}]"
         if not isinstance(obj, PickleRecord) or obj.name not in ("Agent", "StaticObject"):
             raise self.fail(field, f"expected an Agent or StaticObject, got {getattr(obj, 'name', type(obj).__name__)}")
@@ -216,30 +243,20 @@ class _Converter:
             raise self.fail(field + "._tracked_object_type", f"unsupported TrackedObjectType {type_value}")
         box = self.expect(self.field(obj, "_box", field), "OrientedBox", field + "._box")
         x, y, heading = self.se2(self.field(box, "_center", field + "._box"), field + "._box._center")
-        exact = [x, y, heading, float(self.field(box, "_length", field + "._box")), float(self.field(box, "_width", field + "._box"))]
-        first = next((k for k, b in enumerate(frames) if b is not None), None)
-        if first is None:
-            raise self.fail(field, "the track is in no occupancy map")
-        corners_exact = box_corners(np.array(exact))  # [4, 2]
-        corners_cached = np.asarray(_box_polygon(frames[first]).exterior.coords)[:4]
-        if np.abs(corners_exact - corners_cached).max() <= BOX_TOLERANCE:
-            frames[first] = exact
-        velocity = [0.0, 0.0]
+        exact = np.array([x, y, heading, float(self.field(box, "_length", field + "._box")), float(self.field(box, "_width", field + "._box"))])
+        velocity = (0.0, 0.0)
         if obj.name == "Agent":
-            velocity = list(self.vector2d(self.field(obj, "_velocity", field), field + "._velocity"))
-        entry: dict[str, Any] = {"token": token, "type": OBJECT_TYPE_NAMES[type_value], "velocity": velocity}
+            velocity = self.vector2d(self.field(obj, "_velocity", field), field + "._velocity")
         height = box.get("_height")
-        if height is not None:
-            entry["height"] = float(height)
-        entry["boxes"] = frames
-        return entry
+        return OBJECT_TYPE_NAMES[type_value], velocity, None if height is None else float(height), exact
 
-    def map(self, drivable_map: Any) -> list[dict[str, Any]]:
+    def map(self, drivable_map: Any) -> tuple[list[str], list[str], np.ndarray]:
+        """Ids, layers and the cached shapely polygons (a MultiPolygon gives one entry per part)."""
         drivable_map = self.expect(drivable_map, "PDMDrivableMap", "drivable_area_map")
         ids, layers, geometries = drivable_map.arg(0), drivable_map.arg(1), drivable_map.arg(2)
         if not len(ids) == len(layers) == len(geometries):
             raise self.fail("drivable_area_map", f"{len(ids)} ids, {len(layers)} layers, {len(geometries)} polygons")
-        entries = []
+        out_ids, out_layers, out_polygons = [], [], []
         for i, (map_id, layer, polygon) in enumerate(zip(ids, layers, geometries)):
             field = f"drivable_area_map[{i}] (id {map_id!r})"
             layer_value = int(self.expect(layer, "SemanticMapLayer", field).arg(0))
@@ -247,43 +264,58 @@ class _Converter:
                 raise self.fail(field, f"SemanticMapLayer {layer_value} is not a v1.1 drivable-map layer {sorted(MAP_LAYER_NAMES)}")
             parts = list(polygon.geoms) if isinstance(polygon, shapely.MultiPolygon) else [polygon]
             for part in parts:
-                if not isinstance(part, shapely.Polygon):
-                    raise self.fail(field, f"expected a Polygon, got {part.geom_type}")
-                entry: dict[str, Any] = {
-                    "id": str(map_id),
-                    "layer": MAP_LAYER_NAMES[layer_value],
-                    "polygon": np.asarray(part.exterior.coords)[:, :2].tolist(),
-                }
-                if len(part.interiors):
-                    entry["holes"] = [np.asarray(r.coords)[:, :2].tolist() for r in part.interiors]
-                entries.append(entry)
-        return entries
+                if not isinstance(part, shapely.Polygon) or part.is_empty:
+                    raise self.fail(field, f"expected a non-empty Polygon, got {getattr(part, 'geom_type', type(part).__name__)}")
+                out_ids.append(str(map_id))
+                out_layers.append(MAP_LAYER_NAMES[layer_value])
+                out_polygons.append(part)
+        polygons = np.empty(len(out_polygons), dtype=object)
+        polygons[:] = out_polygons
+        return out_ids, out_layers, polygons
 
-    def centerline(self, path: Any) -> list[list[float]]:
+    def centerline(self, path: Any) -> np.ndarray:  # [K, 3]
         path = self.expect(path, "PDMPath", "centerline")
-        return [list(self.se2(p, f"centerline[{i}]")) for i, p in enumerate(path.arg(0))]
+        return np.array([self.se2(p, f"centerline[{i}]") for i, p in enumerate(path.arg(0))], dtype=np.float64).reshape(-1, 3)
 
-    def record(self, cache: PickleRecord) -> dict[str, Any]:
+    def scene(self, cache: PickleRecord) -> Scene:
         token = self.path.parent.name
         log_name = self.path.parent.parent.parent.name if len(self.path.parts) >= 4 else None
         ego_state = self.expect(self.field(cache, "ego_state", "MetricCache"), "EgoState", "ego_state")
-        record: dict[str, Any] = {"format": SCENE_FORMAT, "token": token}
-        if log_name:
-            record["log_name"] = log_name
-        record["ego"] = self.ego(ego_state)
-        vehicle = self.vehicle(ego_state)
-        if vehicle is not None:
-            record["vehicle"] = vehicle
-        record["pdm_closed"] = self.pdm_closed(self.field(cache, "trajectory", "MetricCache"))
-        record["objects"] = self.objects(self.field(cache, "observation", "MetricCache"))
-        record["map"] = self.map(self.field(cache, "drivable_area_map", "MetricCache"))
-        record["centerline"] = self.centerline(self.field(cache, "centerline", "MetricCache"))
-        record["route_lane_ids"] = [str(r) for r in self.field(cache, "route_lane_ids", "MetricCache")]
-        return record
-
-
-def _box_polygon(box: list[float]) -> shapely.Polygon:
-    return shapely.polygons(box_corners(np.asarray(box, dtype=np.float64)))
+        ego = self.ego(ego_state)
+        pdm_closed = self.pdm_closed(self.field(cache, "trajectory", "MetricCache"))
+        tokens, types, velocity, height, boxes = self.objects(self.field(cache, "observation", "MetricCache"))
+        map_ids, map_layers, map_polygons = self.map(self.field(cache, "drivable_area_map", "MetricCache"))
+        centerline = self.centerline(self.field(cache, "centerline", "MetricCache"))
+        checks = (
+            ("ego_state", np.array([ego.x, ego.y, ego.heading, ego.vx, ego.vy, ego.ax, ego.ay])),
+            ("trajectory", pdm_closed),
+            ("observation._occupancy_maps", boxes[~np.isnan(boxes[..., 0])]),
+            ("observation._unique_objects velocity", velocity),
+            ("centerline", centerline),
+        )
+        for name, array in checks:
+            if not np.all(np.isfinite(array)):
+                raise self.fail(name, "non-finite values")
+        if len(centerline) < 2:
+            raise self.fail("centerline", f"expected at least 2 poses, got {len(centerline)}")
+        return Scene(
+            token=token,
+            ego=ego,
+            pdm_closed=pdm_closed,
+            object_tokens=tuple(tokens),
+            object_types=tuple(types),
+            object_velocity=velocity,
+            object_height=height,
+            object_boxes=boxes,
+            map_ids=tuple(map_ids),
+            map_layers=tuple(map_layers),
+            map_polygons=map_polygons,
+            centerline=centerline,
+            route_lane_ids=tuple(str(r) for r in self.field(cache, "route_lane_ids", "MetricCache")),
+            log_name=log_name,
+            vehicle=self.vehicle(ego_state),
+            source=str(self.path),
+        )
 
 
 def boxes_from_polygons(polygons: np.ndarray, path: Path | str = "<cache>", field: str = "polygons") -> np.ndarray:
