@@ -139,22 +139,57 @@ def _prompt_token_ids(processor, messages) -> list[int]:
     return processor(text=[text], images=images, return_tensors="pt")["input_ids"][0].tolist()
 
 
+class _RecordingServer:
+    """Stands in for the vLLM server: records what the agent loop sends, answers with one token."""
+
+    def __init__(self, tokenizer):
+        self.tokenizer = tokenizer
+        self.prompt_ids = self.images = None
+
+    async def generate(self, request_id, prompt_ids, sampling_params, image_data=None, **kwargs):
+        from verl.workers.rollout.replica import TokenOutput
+
+        self.prompt_ids, self.images = list(prompt_ids), image_data
+        return TokenOutput(token_ids=self.tokenizer.encode("TRAJ_0001<|im_end|>"))
+
+
+def _agent_loop_prompt(processor, data_config, raw_prompt):
+    """Run verl's own SingleTurnAgentLoop on a dataset row; returns (prompt ids, images) it sent."""
+    from verl.experimental.agent_loop.agent_loop import DictConfigWrap
+    from verl.experimental.agent_loop.single_turn_agent_loop import SingleTurnAgentLoop
+
+    config = OmegaConf.create({"actor_rollout_ref": {"rollout": {"prompt_length": 1024, "response_length": 32}}})
+    server = _RecordingServer(processor.tokenizer)
+    loop = SingleTurnAgentLoop(
+        trainer_config=DictConfigWrap(config),
+        server_manager=server,
+        tokenizer=processor.tokenizer,
+        processor=processor,
+        dataset_cls=NordDrivingDataset,
+        data_config=DictConfigWrap(data_config),
+        hf_model_type="qwen2_5_vl",
+    )
+    output = loop.loop.run_until_complete(loop.run({}, raw_prompt=raw_prompt))
+    assert output.prompt_ids == server.prompt_ids
+    return server.prompt_ids, server.images
+
+
 def test_prompt_is_identical_in_sft_rl_and_evaluation(world):
     processor = world["processor"]
     dataset = rl_dataset(world)
     sft = NordSFTDataset([str(p) for p in world["paths"]["sft"]], processor.tokenizer, sft_config(pad_mode="no_padding"), processor)
     generation_prompt = processor.tokenizer.encode("<|im_start|>assistant\n")
+    image_pad = processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
     for i, sample in enumerate(world["samples"]):
-        evaluation = inference_messages(sample, world["prompt"])
-        rl_ids = _prompt_token_ids(processor, dataset[i]["raw_prompt"])
-        eval_ids = _prompt_token_ids(processor, evaluation)
+        rl_ids, rl_images = _agent_loop_prompt(processor, rl_data_config(), dataset[i]["raw_prompt"])
+        eval_ids = _prompt_token_ids(processor, inference_messages(sample, world["prompt"]))
         item = sft[i]
         n_prompt = int(torch.nonzero(item["loss_mask"])[0, 0])
         sft_ids = item["input_ids"][:n_prompt].tolist()
         assert rl_ids == eval_ids == sft_ids
         assert sft_ids[-len(generation_prompt) :] == generation_prompt
-        image_pad = processor.tokenizer.convert_tokens_to_ids("<|image_pad|>")
         assert sft_ids.count(image_pad) == 3 * IMAGE_TOKENS_PER_CAMERA
+        assert [image.size for image in rl_images] == [(56, 28)] * 3
 
 
 @pytest.mark.parametrize("variant", ["sft_abs", "sft_bytes", "sft"])
