@@ -153,6 +153,15 @@ def test_copy_images_makes_a_self_contained_folder(tmp_path):
             assert Path(image["path"]).is_relative_to(out.resolve()) and Path(image["path"]).is_file()
 
 
+@pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
+def test_paper_sets_split_sft_80_20(tmp_path):
+    _make_dataset(tmp_path)
+    assert navsim_cli.main(_args(tmp_path, paper_sets=True, name="paper")) == 0
+    rows = json.loads((tmp_path / "out" / "paper" / "report.json").read_text())["parquet"]
+    # 8 samples -> 6 / 2; the RL set is balanced over straight / left / right and this data has no straight sample
+    assert rows == {"sft_train": 6, "sft_val": 2}
+
+
 class _Evil:
     def __reduce__(self):
         import subprocess

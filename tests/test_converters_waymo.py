@@ -360,3 +360,19 @@ def test_convert_waymo_damaged_input(tmp_path, capsys):
     assert waymo_cli.main(args) == 0
     report = json.loads((tmp_path / "d" / "mine" / "report.json").read_text())
     assert report["skipped"]["truncated_file"] == 1 and report["skipped"]["corrupt_record"] == 1 and report["samples"] == 3
+
+
+def test_test_split_without_labels_gives_eval_rows(tmp_path):
+    folder = tmp_path / "in"
+    folder.mkdir()
+    frames = [synthetic_e2ed_frame(f"{i:032x}", 149, MOTIONS[i % 4], with_future=False, seed=i) for i in range(3)]
+    frames.append(dataclasses.replace(frames[0], context_name="no-index-here"))
+    write_records(folder / "test_202504211836-202504220845.tfrecord-00000-of-00266", [encode_e2ed_frame(f) for f in frames])
+    assert waymo_cli.main(_args(tfrecords=[str(folder)], out=tmp_path / "out")) == 0
+    report = json.loads((tmp_path / "out" / "test" / "report.json").read_text())
+    assert report["samples"] == 3 and report["skipped"]["bad_frame_name"] == 1
+    assert report["parquet"] == {"eval": 3}
+    import pyarrow.parquet as pq
+
+    rows = pq.read_table(tmp_path / "out" / "test" / "eval-00000.parquet").to_pylist()
+    assert all(r["reward_model"]["ground_truth"] is None and r["extra_info"]["gt_tokens"] is None for r in rows)

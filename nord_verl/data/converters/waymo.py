@@ -168,6 +168,10 @@ def frame_to_sample(
     """
     name = frame.context_name
     try:
+        frame.frame_index
+    except ValueError as e:
+        raise FrameSkipped("bad_frame_name", f"{source}: {e}") from None
+    try:
         jpegs = {slot: frame.camera(camera)[0].jpeg for slot, camera in CAMERA_FOR_SLOT.items()}
     except KeyError as e:
         raise FrameSkipped("missing_camera", f"{source}: {e.args[0]}") from None
