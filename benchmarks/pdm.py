@@ -8,6 +8,8 @@ Prints milliseconds per candidate (median and p90 over calls) for
 * ``pdm_score_batch``: a GRPO group of 8 candidates per call (per-candidate time = call / 8),
   split into simulation and scoring;
 * ``navsim_driving_scores``: the RL reward path (10 Hz rollouts, scene by path, cached);
+* the same group of 8 on the scenes with 40 extra moving vehicles placed 15-100 m around
+  the ego (the official README's heavier setting: 69.7 ms median per candidate);
 * the one-off cost of a scene the first time it is scored (parse, geometry, reference).
 
 The official NAVSIM v1.1 devkit takes a median 74.3 ms per candidate on a 2-core Xeon VM
@@ -34,6 +36,7 @@ from nord_verl.rewards.pdm.scorer import reference_metrics, simulate_batch_on_sc
 from nord_verl.scenes import Scene  # noqa: E402
 
 OFFICIAL_MEDIAN_MS = 74.3  # official v1.1 pdm_score call, README of the reference data
+OFFICIAL_CROWDED_MEDIAN_MS = 69.7  # the same with 40 extra vehicles per scene
 GROUP_SIZE = 8
 
 
@@ -70,18 +73,25 @@ def main() -> None:
     reward = _time_calls([(str(paths[t]), rollouts[t]) for t in batches],
                          lambda p, r: navsim_driving_scores(r, None, {"scene_path": p}), args.repeats)
 
+    heavy = {t: with_extra_vehicles(paths[t], 40, np.random.default_rng(0)) for t in batches}
+    for t in heavy:
+        reference_metrics(heavy[t])
+    crowded = _time_calls([(heavy[t], b) for t, b in batches.items()], lambda s, b: pdm_score_batch(s, b), args.repeats)
+
     rows = [
         ("pdm_score (1 candidate / call)", single, 1),
         (f"pdm_score_batch (group of {GROUP_SIZE})", batch, GROUP_SIZE),
         ("  of which simulation", sim, GROUP_SIZE),
         ("  of which scoring", scoring, GROUP_SIZE),
         (f"navsim_driving_scores (group of {GROUP_SIZE})", reward, GROUP_SIZE),
+        (f"pdm_score_batch, +40 vehicles (group of {GROUP_SIZE})", crowded, GROUP_SIZE),
     ]
     print(f"{'path':44s} {'median ms/cand':>15s} {'p90 ms/cand':>12s} {'CPU ms/cand':>12s} {'vs official':>12s}")
     for name, (wall, cpu), per_call in rows:
         median = np.median(wall) * 1e3 / per_call
+        official = OFFICIAL_CROWDED_MEDIAN_MS if "+40" in name else OFFICIAL_MEDIAN_MS
         print(f"{name:44s} {median:15.3f} {np.percentile(wall, 90) * 1e3 / per_call:12.3f} "
-              f"{np.median(cpu) * 1e3 / per_call:12.3f} {OFFICIAL_MEDIAN_MS / median:11.1f}x")
+              f"{np.median(cpu) * 1e3 / per_call:12.3f} {official / median:11.1f}x")
     reward_rate = GROUP_SIZE / np.median(reward[0])
     print(f"reward throughput: {reward_rate:.0f} rollouts/s per process")
     print(f"first use of a scene (parse + geometry + reference simulation and metrics): median {np.median(cold) * 1e3:.1f} ms")
@@ -99,6 +109,22 @@ def _time_calls(calls, function, repeats: int) -> tuple[np.ndarray, np.ndarray]:
             wall.append(time.perf_counter() - w0)
             cpu.append(time.process_time() - c0)
     return np.array(wall), np.array(cpu)
+
+
+def with_extra_vehicles(path: Path, count: int, rng: np.random.Generator) -> Scene:
+    """The scene at `path` plus `count` vehicles 15-100 m from the ego, driving straight at 0-15 m/s."""
+    record = json.loads(path.read_text())
+    ego = record["ego"]
+    t = np.arange(51) * 0.1
+    for i in range(count):
+        distance, bearing, heading = rng.uniform(15.0, 100.0), rng.uniform(-np.pi, np.pi), rng.uniform(-np.pi, np.pi)
+        speed = rng.uniform(0.0, 15.0)
+        x = ego["x"] + distance * np.cos(bearing) + speed * np.cos(heading) * t
+        y = ego["y"] + distance * np.sin(bearing) + speed * np.sin(heading) * t
+        boxes = np.stack([x, y, np.full(51, heading), np.full(51, 4.5), np.full(51, 1.9)], axis=-1)
+        record["objects"].append({"token": f"extra{i:03d}", "type": "vehicle",
+                                  "velocity": [speed * np.cos(heading), speed * np.sin(heading)], "boxes": boxes.tolist()})
+    return Scene.from_json(record)
 
 
 def _to_10hz(poses_2hz: np.ndarray) -> np.ndarray:
