@@ -106,10 +106,12 @@ def test_image_modes(tmp_path, navsim_samples, prompt):
     assert [e["bytes"] for e in inline["images"]] == [Path(p).read_bytes() for p in sample.images]
     assert set(inline["images"][0]) == {"bytes", "min_pixels", "max_pixels"}
     # JPEG bytes held by a sample are written next to the parquet in the path modes
-    held = make_sample("held/1", tuple(jpeg_bytes((i * 50, 0, 0)) for i in range(3)))
-    (row,) = rows(write_sft_parquet([held], tmp_path / "held", prompt=prompt, writer=WriterConfig(**QUIET)).shards)
-    assert [e["image"] for e in row["images"]] == [f"images/held_1_{camera}.jpg" for camera in CAMERAS]
-    assert [(tmp_path / "held" / e["image"]).read_bytes() for e in row["images"]] == list(held.images)
+    held = [make_sample(sid, tuple(jpeg_bytes((i * 50, k, 0)) for i in range(3))) for k, sid in enumerate(("held/1", "held_1"))]
+    written = rows(write_sft_parquet(held, tmp_path / "held", prompt=prompt, writer=WriterConfig(**QUIET)).shards)
+    assert [e["image"] for e in written[1]["images"]] == [f"images/held_1_{camera}.jpg" for camera in CAMERAS]
+    assert written[0]["images"][0]["image"].startswith("images/held_1-")  # cleaned ids never collide
+    for row, sample in zip(written, held):
+        assert [(tmp_path / "held" / e["image"]).read_bytes() for e in row["images"]] == list(sample.images)
 
 
 def test_relative_sample_paths_use_the_image_root(tmp_path, prompt):

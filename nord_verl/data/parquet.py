@@ -37,6 +37,7 @@ resumable: a shard whose footer says it holds the same rows with the same settin
 
 from __future__ import annotations
 
+import hashlib
 import io
 import itertools
 import json
@@ -72,7 +73,7 @@ class WriterConfig:
     shard_size: int = 2048  # rows per parquet shard
     image_mode: str = "relative"  # relative | absolute | bytes (see the module docstring)
     image_root: str | None = None  # base of relative image paths inside the samples; None = cwd
-    images_subdir: str = "images"  # where JPEG bytes held by samples are written in the path modes
+    images_subdir: str = "images"  # where sample-held JPEG bytes and pre-resized images go (path modes)
     image_check: str = "header"  # header: open each image header; decode: decode fully; none
     pre_resize: bool = False  # store JPEGs already resized to the pixel limits (see resized_jpeg)
     jpeg_quality: int = 95  # JPEG quality of pre-resized images
@@ -131,8 +132,12 @@ def read_manifest(out_dir: str | os.PathLike, name: str) -> list[Path]:
 # ----------------------------------------------------------------------------- images
 
 
-def _safe_name(text: str) -> str:
-    return re.sub(r"[^A-Za-z0-9._-]", "_", text)
+def _safe_name(sample_id: str) -> str:
+    """A file-name stem for a sample id; ids changed by the cleaning get a hash so none collide."""
+    safe = re.sub(r"[^A-Za-z0-9._-]", "_", sample_id)
+    if safe != sample_id:
+        safe += "-" + hashlib.sha1(sample_id.encode()).hexdigest()[:8]
+    return safe
 
 
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
