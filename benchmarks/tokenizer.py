@@ -9,6 +9,10 @@ prints median / p90 over trajectories of
   heading         mean absolute heading error at the 2 Hz waypoints [deg],
   10 Hz           mean position error of the 40 decoded 10 Hz poses against the 10 Hz truth [cm],
   naive ADE       ADE when each step is matched on its own (no error feedback), for contrast.
+Two more rows use trajectories not made by our generator: the 10 Hz states that the official
+NAVSIM v1.1 simulator (LQR tracker + kinematic bicycle) produced for the 307 candidates and
+PDM-Closed references in ../shared/data/pdm_public (all of them, and the 250 that drive forward
+with lateral acceleration ≤ 4 m/s²; the others are deliberately wild candidates).
 Then: codebook build time on 1M segments, single-thread encode / decode throughput, and the
 error of a codebook built from box-centre poses (wrong reference point) on rear-axle turns.
 """
@@ -22,7 +26,9 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 import argparse  # noqa: E402
+import json  # noqa: E402
 import time  # noqa: E402
+from pathlib import Path  # noqa: E402
 from dataclasses import replace  # noqa: E402
 
 import numpy as np  # noqa: E402
@@ -33,6 +39,7 @@ from nord_verl.trajectory.shipped import SHIPPED_RECIPES  # noqa: E402
 from nord_verl.trajectory.synthetic import DEFAULT_RANGES, sample_mixture, sample_trajectories  # noqa: E402
 from nord_verl.vehicle import PACIFICA  # noqa: E402
 
+PDM_DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pdm_public"
 HELD_OUT_SEED = 10_000  # build data uses seed 0 (shipped.py)
 TURN_RANGES = replace(DEFAULT_RANGES, turn_yaw_rate=(0.3, 0.45))
 CASES = (  # (label, kind, ranges)
@@ -44,6 +51,8 @@ CASES = (  # (label, kind, ranges)
     ("left turn 0.3-0.45 rad/s", "left_turn", TURN_RANGES),
     ("right turn 0.3-0.45 rad/s", "right_turn", TURN_RANGES),
     ("lane change 8-30 m/s", "lane_change", DEFAULT_RANGES),
+    ("evasive swerve 8-25 m/s", "swerve", DEFAULT_RANGES),
+    ("reversing 0.5-3 m/s", "reverse", DEFAULT_RANGES),
     ("sharp / U-turn 0.1-0.2 1/m", "sharp_turn", DEFAULT_RANGES),
 )
 
@@ -76,6 +85,26 @@ def quantisation_table(codebook: KDiscCodebook, n: int) -> None:
         e = errors(codebook, truth)
         cells = [f"{np.median(e[key]):5.1f} / {np.percentile(e[key], 90):5.1f}" for key in ("ade", "fde", "heading", "10hz", "naive_ade")]
         print("| " + " | ".join([f"{label:28s}"] + [f"{c:13s}" for c in cells]) + " |")
+    simulated = pdm_simulator_trajectories()
+    if simulated is not None:
+        poses, human_like = simulated
+        for label, mask in ((f"NAVSIM sim, all ({len(poses)})", np.ones(len(poses), bool)),
+                            (f"NAVSIM sim, human-like ({human_like.sum()})", human_like)):
+            e = errors(codebook, poses[mask])
+            cells = [f"{np.median(e[key]):5.1f} / {np.percentile(e[key], 90):5.1f}" for key in ("ade", "fde", "heading", "10hz", "naive_ade")]
+            print("| " + " | ".join([f"{label:28s}"] + [f"{c:13s}" for c in cells]) + " |")
+
+
+def pdm_simulator_trajectories() -> tuple[np.ndarray, np.ndarray] | None:
+    """10 Hz rear-axle trajectories [N, 40, 3] simulated by the official NAVSIM scorer, and a human-like mask [N]."""
+    files = [PDM_DATA / "cases.jsonl", PDM_DATA / "pdm_closed_sim.jsonl"]
+    if not all(f.is_file() for f in files):
+        return None
+    states = np.array([json.loads(line)["sim_states"] for f in files for line in f.read_text().splitlines() if line])
+    poses = relative(states[:, :1, :3], states[:, 1:, :3])  # ego frame at t = 0; columns x, y, heading
+    lateral_acceleration = np.abs(states[:, :, 3] * states[:, :, 9]).max(axis=1)  # velocity_x · yaw rate
+    human_like = (lateral_acceleration <= 4.0) & (states[:, :, 3] > -0.1).all(axis=1)
+    return poses, human_like
 
 
 def throughput(codebook: KDiscCodebook, batch: int = 8192, repeats: int = 3) -> None:

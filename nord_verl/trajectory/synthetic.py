@@ -15,12 +15,14 @@ stop_and_go         alternating braking and accelerating phases around 0-10 m/s
 left_turn           4-10 m/s, yaw rate ramping to 0.15-0.6 rad/s, 45-110° heading change
 right_turn          mirror of left_turn
 lane_change         8-30 m/s, 3-3.75 m lateral shift over 3-6 s (minimum-jerk)
+swerve              8-25 m/s, evasive 2-3.5 m lateral shift over 1.2-2.5 s, up to 9 m/s² lateral
+reverse             0.5-3 m/s backwards, parking-like curvature
 sharp_turn          2-5 m/s, curvature 0.1-0.2 1/m (U-turn-like, up to 180°)
 random              Ornstein-Uhlenbeck acceleration and curvature, 0-35 m/s
 ==================  ===========================================================================
 
-Limits common to all kinds: speed in [0, 35] m/s, lateral acceleration ≤ 6 m/s², curvature
-≤ 0.2 1/m. Output ``poses_10hz [N, 1 + 10·duration_s, 3]``: index 0 is the t = 0 pose
+Limits common to all kinds: speed in [0, 35] m/s (reverse: [-3, 0]), lateral acceleration
+≤ 6 m/s² (swerve: ≤ 9 m/s²), curvature ≤ 0.2 1/m. Output ``poses_10hz [N, 1 + 10·duration_s, 3]``: index 0 is the t = 0 pose
 (0, 0, 0), then t = 0.1, 0.2, ... s, in the rear-axle frame at t = 0.
 """
 
@@ -34,6 +36,7 @@ HZ = 10  # output rate [Hz]
 SUBSTEPS = 5  # integration steps per output step
 MAX_SPEED = 35.0  # [m/s]
 MAX_LATERAL_ACCELERATION = 6.0  # [m/s²]
+EVASIVE_LATERAL_ACCELERATION = 9.0  # [m/s²] swerve only
 MAX_CURVATURE = 0.2  # [1/m] ~5 m turning radius
 
 KINDS = (
@@ -46,6 +49,8 @@ KINDS = (
     "left_turn",
     "right_turn",
     "lane_change",
+    "swerve",
+    "reverse",
     "sharp_turn",
     "random",
 )
@@ -67,6 +72,10 @@ class ManeuverRanges:
     lane_change_speed: tuple[float, float] = (8.0, 30.0)  # [m/s]
     lane_change_offset: tuple[float, float] = (3.0, 3.75)  # [m]
     lane_change_duration: tuple[float, float] = (3.0, 6.0)  # [s]
+    swerve_speed: tuple[float, float] = (8.0, 25.0)  # [m/s]
+    swerve_offset: tuple[float, float] = (2.0, 3.5)  # [m]
+    swerve_duration: tuple[float, float] = (1.2, 2.5)  # [s]
+    reverse_speed: tuple[float, float] = (0.5, 3.0)  # [m/s] magnitude
     sharp_turn_speed: tuple[float, float] = (2.0, 5.0)  # [m/s]
     sharp_turn_curvature: tuple[float, float] = (0.1, 0.2)  # [1/m]
 
@@ -82,9 +91,11 @@ DEFAULT_MIX = {
     "stop_and_go": 0.06,
     "left_turn": 0.09,
     "right_turn": 0.09,
-    "lane_change": 0.10,
+    "lane_change": 0.09,
+    "swerve": 0.04,
+    "reverse": 0.02,
     "sharp_turn": 0.06,
-    "random": 0.16,
+    "random": 0.11,
 }
 """Share of each kind in the data the shipped codebooks are built from."""
 
@@ -157,17 +168,23 @@ def _profiles(kind: str, n: int, t: np.ndarray, rng: np.random.Generator, ranges
         sign = 1.0 if kind == "left_turn" else -1.0 if kind == "right_turn" else rng.choice([-1.0, 1.0], size=(n, 1))
         curvature = sign * window * yaw_rate / np.maximum(speed, 0.5)
         return speed, curvature
-    if kind == "lane_change":
-        speed = _uniform(rng, ranges.lane_change_speed, n)
+    if kind in ("lane_change", "swerve"):
+        swerve = kind == "swerve"
+        speed = _uniform(rng, ranges.swerve_speed if swerve else ranges.lane_change_speed, n)
         speed = _speed_from_acceleration(speed, _ou_noise(rng, n, steps, dt, 2.0, 0.2), dt)
-        offset = _uniform(rng, ranges.lane_change_offset, n) * rng.choice([-1.0, 1.0], size=(n, 1))
-        duration = _uniform(rng, ranges.lane_change_duration, n)
+        offset = _uniform(rng, ranges.swerve_offset if swerve else ranges.lane_change_offset, n)
+        offset = offset * rng.choice([-1.0, 1.0], size=(n, 1))
+        duration = _uniform(rng, ranges.swerve_duration if swerve else ranges.lane_change_duration, n)
         start = rng.uniform(-2.0, 3.0, size=(n, 1))
         u = np.clip((t - start) / duration, 0.0, 1.0)
         # lateral offset y = Y (10u³ - 15u⁴ + 6u⁵) along the path; curvature ≈ d²y/ds²
         d2y_du2 = offset * (60.0 * u - 180.0 * u**2 + 120.0 * u**3)
         path_length = speed[:, :1] * duration
         return speed, d2y_du2 / path_length**2
+    if kind == "reverse":
+        speed = _speed_from_acceleration(_uniform(rng, ranges.reverse_speed, n), _ou_noise(rng, n, steps, dt, 1.5, 0.3), dt)
+        speed = -np.minimum(speed, ranges.reverse_speed[1])
+        return speed, _ou_noise(rng, n, steps, dt, 1.5, 0.06)
     if kind == "random":
         v0 = rng.uniform(0.0, MAX_SPEED, size=(n, 1))
         speed = _speed_from_acceleration(v0, _ou_noise(rng, n, steps, dt, 1.5, 1.2), dt)
@@ -176,10 +193,14 @@ def _profiles(kind: str, n: int, t: np.ndarray, rng: np.random.Generator, ranges
     raise ValueError(f"unknown trajectory kind {kind!r}; choose from {KINDS}")
 
 
-def _integrate(speed: np.ndarray, curvature: np.ndarray, dt: float) -> np.ndarray:
-    """Rear-axle kinematics (trapezoidal in heading, midpoint in position) -> poses [n, S, 3]."""
+def _integrate(speed: np.ndarray, curvature: np.ndarray, dt: float, lateral_acceleration: float) -> np.ndarray:
+    """Rear-axle kinematics (trapezoidal in heading, midpoint in position) -> poses [n, S, 3].
+
+    ``speed`` is signed (negative when reversing); curvature is clipped to ``MAX_CURVATURE``
+    and to ``lateral_acceleration`` [m/s²].
+    """
     curvature = np.clip(curvature, -MAX_CURVATURE, MAX_CURVATURE)
-    lateral_limit = MAX_LATERAL_ACCELERATION / np.maximum(speed, 1e-6) ** 2
+    lateral_limit = lateral_acceleration / np.maximum(np.abs(speed), 1e-6) ** 2
     curvature = np.clip(curvature, -lateral_limit, lateral_limit)
     yaw_rate = speed * curvature
     heading = np.concatenate([np.zeros((len(speed), 1)), np.cumsum(0.5 * (yaw_rate[:, 1:] + yaw_rate[:, :-1]) * dt, axis=1)], axis=1)
@@ -205,7 +226,8 @@ def sample_trajectories(
     out_steps = int(round(duration_s * HZ))
     t = np.arange(out_steps * SUBSTEPS + 1) / (HZ * SUBSTEPS)  # [S] fine grid [s]
     speed, curvature = _profiles(kind, n, t, rng, ranges)
-    return _integrate(speed, curvature, t[1] - t[0])[:, ::SUBSTEPS]
+    lateral = EVASIVE_LATERAL_ACCELERATION if kind == "swerve" else MAX_LATERAL_ACCELERATION
+    return _integrate(speed, curvature, t[1] - t[0], lateral)[:, ::SUBSTEPS]
 
 
 def sample_mixture(
