@@ -291,3 +291,17 @@ def test_missing_column_names_the_file(world, tmp_path):
     pq.write_table(pq.read_table(world["paths"]["rl"][0]).drop(["images"]), path)
     with pytest.raises(DatasetRowError, match=r"no_images\.parquet: missing column\(s\) \['images'\]"):
         rl_dataset(world, files=[path])
+
+
+def test_rl_parquet_with_inline_jpeg_bytes(world, tmp_path):
+    from PIL import Image
+
+    shards = write_rl_parquet(
+        world["samples"][:1], tmp_path, prompt=world["prompt"], writer=WriterConfig(image_mode="bytes", progress=False)
+    ).shards
+    (message,) = rl_dataset(world, files=shards)[0]["raw_prompt"]
+    items = [item for item in message["content"] if item["type"] == "image"]
+    assert all(isinstance(item["image"], Image.Image) and "bytes" not in item for item in items)
+    images, _, _ = NordDrivingDataset._process_multi_modal_info([message], 14, rl_data_config())
+    for image, camera in zip(images, CAMERAS):
+        assert np.allclose(mean_colour(image), CAMERA_COLOURS[camera], atol=12)
