@@ -376,17 +376,35 @@ def _parse_objects(value: Any, source: str) -> tuple[tuple[str, ...], tuple[str,
         if not isinstance(frames, list) or len(frames) != NUM_FRAMES:
             count = len(frames) if isinstance(frames, list) else type(frames).__name__
             raise _fail(source, prefix + "boxes", f"expected a list of {NUM_FRAMES} boxes or nulls, got {count}")
-        for k, box in enumerate(frames):
-            if box is None:
-                continue
-            boxes[i, k] = _float_array(box, (5,), source, f"{prefix}boxes[{k}]")
-            if boxes[i, k, 3] <= 0 or boxes[i, k, 4] <= 0:
-                raise _fail(source, f"{prefix}boxes[{k}]", f"length and width must be positive, got {box!r}")
+        boxes[i] = _parse_boxes(frames, source, prefix + "boxes")
         if np.isnan(boxes[i, :, 0]).all():
             raise _fail(source, prefix + "boxes", "the track is absent in every frame")
         tokens.append(token)
         types.append(object_type)
     return tuple(tokens), tuple(types), velocity, height, boxes
+
+
+def _parse_boxes(frames: list[Any], source: str, field_name: str) -> np.ndarray:
+    """51 boxes or nulls -> [51, 5] with NaN rows for nulls; one numpy conversion when the data are clean."""
+    present = [box is not None for box in frames]
+    try:
+        boxes = np.array([box if box is not None else _ABSENT_BOX for box in frames], dtype=np.float64)
+        clean = boxes.shape == (NUM_FRAMES, 5) and bool(np.isfinite(boxes[present]).all() and (boxes[present, 3:] > 0).all())
+    except (TypeError, ValueError):
+        clean = False
+    if clean:
+        return boxes
+    boxes = np.full((NUM_FRAMES, 5), np.nan)
+    for k, box in enumerate(frames):  # slow path: find and name the first bad box
+        if box is None:
+            continue
+        boxes[k] = _float_array(box, (5,), source, f"{field_name}[{k}]")
+        if boxes[k, 3] <= 0 or boxes[k, 4] <= 0:
+            raise _fail(source, f"{field_name}[{k}]", f"length and width must be positive, got {box!r}")
+    return boxes
+
+
+_ABSENT_BOX = [np.nan] * 5
 
 
 def _ring(value: Any, source: str, field_name: str) -> np.ndarray:
