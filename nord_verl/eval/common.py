@@ -1,0 +1,88 @@
+"""Options and the run shared by `nord-verl eval-navsim` and `nord-verl eval-waymo`."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import Any
+
+DATA_SOURCES = {"navsim": "navsim", "waymo": "waymo_e2e"}
+
+
+def add_common_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dump", metavar="DUMP",
+                        help="generation dump: a JSONL file, or a verl trainer.validation_data_dir of '<step>.jsonl' "
+                             "files (lines of verl's dump, or {id, text} / {id, texts: [...]})")
+    parser.add_argument("--step", type=int, default=None,
+                        help="which '<step>.jsonl' of a dump directory to evaluate (default: the latest)")
+    parser.add_argument("--data", nargs="+", default=[], metavar="PARQUET",
+                        help="RL / evaluation parquet files (or their .shards.json manifests) written by "
+                             "nord-verl convert-*; give ground truth and extra_info to dumps that lack them")
+    parser.add_argument("--codebook", default=None, metavar="PATH",
+                        help="codebook the TRAJ ids index (default: the shipped codebook of --vocab-size)")
+    parser.add_argument("--vocab-size", type=int, default=2048, help="number of TRAJ tokens (default: 2048)")
+    parser.add_argument("--checkpoint", default=None, metavar="DIR",
+                        help="the evaluated checkpoint: its recorded codebook hash must match the codebook, and "
+                             "its tokenizer counts tokens per answer")
+    parser.add_argument("--tokenizer", default=None, metavar="DIR",
+                        help="tokenizer for tokens per answer when the dump has no num_tokens (default: --checkpoint)")
+    parser.add_argument("--workers", type=int, default=1, help="scoring processes (default: 1)")
+    parser.add_argument("--name", default="NoRD", help="method name in the table (default: NoRD)")
+    parser.add_argument("--out", default=None, metavar="DIR",
+                        help="output directory for the Markdown / CSV / JSON files (default: next to the dump, "
+                             "'<dump>_eval')")
+    parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
+
+
+def load_tokenizer(args: argparse.Namespace):
+    """The tokenizer of --tokenizer / --checkpoint, or None."""
+    source = args.tokenizer or args.checkpoint
+    if source is None:
+        return None
+    from transformers import AutoTokenizer
+
+    return AutoTokenizer.from_pretrained(source)
+
+
+def run_eval(args: argparse.Namespace, benchmark: str, scorer_kwargs: dict[str, Any]) -> tuple[Path, dict, list]:
+    """Read, join, score: returns ``(output dir, run info, scored samples)``."""
+    from nord_verl.eval.dumps import attach_references, data_files, read_generations, read_reference_rows
+    from nord_verl.eval.scoring import dumped_score_mismatch, score_samples
+    from nord_verl.rewards.nord_reward import load_codebook
+
+    data_source = DATA_SOURCES[benchmark]
+    file, samples = read_generations(args.dump, args.step)
+    if args.data:
+        attach_references(samples, read_reference_rows(data_files(args.data)))
+    missing = [s for s in samples if s.ground_truth is None and not (s.extra_info or {}).get("scene_path")]
+    if missing:
+        raise ValueError(f"{missing[0].source}: sample {missing[0].key!r} has no ground truth; pass --data PARQUET")
+    codebook = load_codebook(args.codebook, args.vocab_size)
+    if args.checkpoint:
+        from nord_verl.model.checkpoint import read_checkpoint_info
+
+        read_checkpoint_info(args.checkpoint).check_codebook(
+            codebook.codebook_hash, codebook.vocab_size, source=f"--checkpoint {args.checkpoint}"
+        )
+    scored = score_samples(samples, data_source, args.codebook, args.vocab_size, scorer_kwargs,
+                           workers=args.workers, progress=not args.no_progress)
+    out = Path(args.out) if args.out else file.with_name(file.stem + "_eval")
+    out.mkdir(parents=True, exist_ok=True)
+    info = {
+        "dump": str(file),
+        "data": [str(p) for p in args.data],
+        "codebook_hash": codebook.codebook_hash,
+        "dumped_vs_recomputed_reward": dumped_score_mismatch(scored),
+    }
+    return out, info, (samples, scored)
+
+
+def write_outputs(out: Path, prefix: str, table, per_sample, summary: dict) -> list[Path]:
+    paths = [out / f"{prefix}_table.md", out / f"{prefix}_table.csv", out / f"{prefix}_per_sample.csv",
+             out / f"{prefix}_eval.json"]
+    paths[0].write_text(table.markdown())
+    paths[1].write_text(table.csv())
+    paths[2].write_text(per_sample.csv())
+    paths[3].write_text(json.dumps(summary, indent=1) + "\n")
+    return paths

@@ -1,0 +1,193 @@
+"""Generation dumps -> one :class:`Generation` (all answers of one sample) per sample.
+
+Accepted JSONL lines (a file, or a directory of verl's ``<step>.jsonl`` dumps):
+
+- verl's validation dump (``trainer.validation_data_dir``; ``RayPPOTrainer._write_generations``):
+  ``input, output, gts, score, step`` [+ ``uid`` from the V1 trainer, + every reward extra-info key].
+  The answers of one prompt (``rollout.val_kwargs.n``) share the uuid part of ``uid``; without
+  ``uid`` they share ``(input, gts)``.
+- ``{"id", "text"}`` (one answer per line; lines with the same id add answers) or
+  ``{"id", "texts": [...]}``, optionally with ``ground_truth``, ``extra_info``, ``data_source`` and
+  ``num_tokens`` (an int per answer), as ``generate_vllm.py`` writes.
+
+Samples are matched to their RL / evaluation parquet rows (``--data``) by ``id`` =
+``extra_info.sample_id``, or by the ground truth itself (NAVSIM: the scene token).
+"""
+
+from __future__ import annotations
+
+import json
+import re
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+DUMP_NAME = re.compile(r"^(\d+)\.jsonl$")
+
+
+@dataclass
+class Generation:
+    """All answers of one sample, in dump order."""
+
+    key: str  # sample id, or the dump's group key
+    texts: list[str] = field(default_factory=list)
+    ground_truth: Any = None
+    extra_info: dict | None = None
+    data_source: str | None = None
+    num_tokens: list[int | None] = field(default_factory=list)  # per answer, when the dump knows it
+    dumped_score: list[float | None] = field(default_factory=list)  # verl's reward per answer, for a cross-check
+    source: str = ""  # "file:line" of the first answer, for messages
+
+
+def canonical(value: Any) -> str:
+    """A stable text key of a JSON-like value (ground truths are matched by it)."""
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=_jsonable)
+
+
+def _jsonable(value: Any) -> Any:
+    if hasattr(value, "tolist"):
+        return value.tolist()
+    raise TypeError(f"cannot use a {type(value).__name__} as a key")
+
+
+def dump_file(path: str | Path, step: int | None = None) -> Path:
+    """``path`` itself, or the ``<step>.jsonl`` in a dump directory (default: the latest step)."""
+    path = Path(path)
+    if path.is_file():
+        return path
+    if not path.is_dir():
+        raise FileNotFoundError(f"{path}: no such file or directory")
+    dumps = sorted((int(m.group(1)), p) for p in path.iterdir() if (m := DUMP_NAME.match(p.name)))
+    if not dumps:
+        raise FileNotFoundError(f"{path}: no '<step>.jsonl' dumps (trainer.validation_data_dir of a verl run)")
+    if step is None:
+        return dumps[-1][1]
+    chosen = [p for s, p in dumps if s == step]
+    if not chosen:
+        raise FileNotFoundError(f"{path}: no {step}.jsonl; steps present: {[s for s, _ in dumps]}")
+    return chosen[0]
+
+
+def _verl_key(record: Mapping[str, Any]) -> str:
+    uid = record.get("uid")
+    if uid is not None:
+        parts = str(uid).rsplit("_", 2)
+        return parts[0] if len(parts) == 3 else str(uid)
+    return canonical([record.get("input"), record.get("gts")])
+
+
+def _number_or_none(value: Any) -> float | None:
+    return float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else None
+
+
+def read_generations(path: str | Path, step: int | None = None) -> tuple[Path, list[Generation]]:
+    """The dump file read and its samples, in first-appearance order."""
+    file = dump_file(path, step)
+    samples: dict[str, Generation] = {}
+    with file.open() as handle:
+        for line_no, line in enumerate(handle, 1):
+            if not line.strip():
+                continue
+            where = f"{file}:{line_no}"
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{where}: not JSON ({err.msg})") from None
+            if not isinstance(record, dict):
+                raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
+            if "output" in record:
+                key, texts = _verl_key(record), [record["output"]]
+                tokens: list = [None]
+                scores = [_number_or_none(record.get("score"))]
+                ground_truth, extra_info, data_source = record.get("gts"), None, record.get("data_source")
+            elif "id" in record and ("text" in record or "texts" in record):
+                key = str(record["id"])
+                texts = [record["text"]] if "text" in record else list(record["texts"])
+                tokens = record.get("num_tokens")
+                tokens = [None] * len(texts) if tokens is None else ([tokens] if "text" in record else list(tokens))
+                if len(tokens) != len(texts):
+                    raise ValueError(f"{where}: {len(tokens)} num_tokens for {len(texts)} texts")
+                scores = [None] * len(texts)
+                ground_truth, extra_info = record.get("ground_truth"), record.get("extra_info")
+                data_source = record.get("data_source")
+            else:
+                raise ValueError(
+                    f"{where}: neither a verl dump line (input, output, gts, score) nor an "
+                    f"{{id, text}} / {{id, texts}} line; fields: {sorted(record)}"
+                )
+            bad = [t for t in texts if not isinstance(t, str)]
+            if bad:
+                raise ValueError(f"{where}: answer text must be a string, got {bad[0]!r}")
+            sample = samples.get(key)
+            if sample is None:
+                sample = samples[key] = Generation(key=key, source=where)
+            sample.texts.extend(texts)
+            sample.num_tokens.extend(tokens)
+            sample.dumped_score.extend(scores)
+            for name, value in (("ground_truth", ground_truth), ("extra_info", extra_info), ("data_source", data_source)):
+                if value is None:
+                    continue
+                current = getattr(sample, name)
+                if current is None:
+                    setattr(sample, name, value)
+                elif canonical(current) != canonical(value):
+                    raise ValueError(f"{where}: sample {key!r} has two different {name} values")
+    if not samples:
+        raise ValueError(f"{file}: the dump holds no answers")
+    return file, list(samples.values())
+
+
+def data_files(paths: Iterable[str | Path]) -> list[Path]:
+    """Parquet files from paths that are files or ``<name>.shards.json`` manifests."""
+    from nord_verl.data.parquet import read_manifest
+
+    files: list[Path] = []
+    for path in map(Path, paths):
+        if path.name.endswith(".shards.json"):
+            files.extend(read_manifest(path.parent, path.name[: -len(".shards.json")]))
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise FileNotFoundError(f"{path}: no such parquet file or .shards.json manifest")
+    return files
+
+
+def read_reference_rows(files: Iterable[str | Path]) -> list[dict[str, Any]]:
+    """``data_source``, ``ground_truth`` and ``extra_info`` of every row of RL / evaluation parquet files."""
+    import pyarrow.parquet as pq
+
+    rows = []
+    for file in files:
+        table = pq.read_table(file, columns=["data_source", "reward_model", "extra_info"])
+        for row in table.to_pylist():
+            rows.append({
+                "data_source": row["data_source"],
+                "ground_truth": (row["reward_model"] or {}).get("ground_truth"),
+                "extra_info": row["extra_info"] or {},
+                "source": str(file),
+            })
+    return rows
+
+
+def attach_references(samples: list[Generation], rows: list[dict[str, Any]]) -> None:
+    """Fill ``ground_truth`` / ``extra_info`` / ``data_source`` of each sample from its parquet row.
+
+    A sample is matched by ``key == extra_info.sample_id`` first, then by its ground truth.
+    """
+    by_id = {str(r["extra_info"].get("sample_id")): r for r in rows if r["extra_info"].get("sample_id") is not None}
+    by_truth: dict[str, dict[str, Any]] = {}
+    for row in rows:
+        if row["ground_truth"] is not None:
+            by_truth.setdefault(canonical(row["ground_truth"]), row)
+    for sample in samples:
+        row = by_id.get(sample.key)
+        if row is None and sample.ground_truth is not None:
+            row = by_truth.get(canonical(sample.ground_truth))
+        if row is None:
+            raise LookupError(
+                f"{sample.source}: sample {sample.key!r} matches no --data row (by extra_info.sample_id or by ground truth)"
+            )
+        sample.ground_truth = row["ground_truth"] if sample.ground_truth is None else sample.ground_truth
+        sample.extra_info = {**row["extra_info"], **(sample.extra_info or {})}
+        sample.data_source = sample.data_source or row["data_source"]

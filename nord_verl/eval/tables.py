@@ -1,0 +1,209 @@
+"""The paper's evaluation tables from scored samples, as rows of numbers plus Markdown / CSV writers.
+
+NAVSIM (NoRD Table 2): PDMS and its sub-metrics NC, DAC, DDC, TTC, EP, C, each the mean over
+scenes of the per-scene value (as NAVSIM's ``pdm_score`` aggregate), in percent. Rows: the
+first answer of each scene (the policy at validation temperature) and the best-of-N oracle,
+which keeps for each scene the answer with the highest PDMS among its first N (ties: the
+earlier answer) and reports that answer's sub-metrics.
+
+WaymoE2E (NoRD Supp. Table 8): RFS per scenario cluster (mean over the cluster's frames),
+their unweighted mean over the clusters present (the leaderboard's "average score",
+specs/rfs.md §4), the mean over all frames, and ADE@3 s / 5 s against the top-rated rater.
+
+Malformed answers (not exactly N valid TRAJ tokens) count as failures: PDMS, RFS and every
+sub-metric are 0 for them; ADE, which has no failure value, is averaged over the decodable
+answers only, and the share of decodable answers is reported.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from nord_verl.eval.scoring import ScoredSample, answer_matrix
+
+NAVSIM_COLUMNS = (("pdm_score", "PDMS"), ("nc", "NC"), ("dac", "DAC"), ("ddc", "DDC"), ("ttc", "TTC"),
+                  ("ep", "EP"), ("comfort", "C"))
+
+
+@dataclass
+class Table:
+    """A rendered table: header names and rows of cells (numbers or text)."""
+
+    headers: list[str]
+    rows: list[list[Any]]
+    notes: list[str]
+    digits: int = 2  # decimals of float cells in Markdown
+
+    def markdown(self) -> str:
+        digits = self.digits
+
+        def cell(value: Any) -> str:
+            if value is None:
+                return "–"
+            if isinstance(value, float):
+                return f"{value:.{digits}f}"
+            return str(value)
+
+        lines = ["| " + " | ".join(self.headers) + " |", "|" + "|".join("---" for _ in self.headers) + "|"]
+        lines += ["| " + " | ".join(cell(v) for v in row) + " |" for row in self.rows]
+        lines += [""] + [f"- {note}" for note in self.notes] if self.notes else []
+        return "\n".join(lines) + "\n"
+
+    def csv(self) -> str:
+        buffer = io.StringIO()
+        writer = csv.writer(buffer)
+        writer.writerow(self.headers)
+        writer.writerows([["" if v is None else v for v in row] for row in self.rows])
+        return buffer.getvalue()
+
+
+def answers_per_sample(scored: Sequence[ScoredSample]) -> np.ndarray:
+    return np.array([len(s.results) for s in scored], dtype=np.int64)
+
+
+def token_counts(scored: Sequence[ScoredSample], tokenizer: Any = None, texts: Sequence[Sequence[str]] | None = None):
+    """Generated tokens of each first answer (``[samples]``, incl. the end-of-turn token), or None.
+
+    From the dump's ``num_tokens`` when every first answer has one, else by encoding the text
+    with ``tokenizer`` (+1 for ``<|im_end|>``), else unknown.
+    """
+    known = [s.num_tokens[0] if s.num_tokens else None for s in scored]
+    if all(k is not None for k in known):
+        return np.array(known, dtype=np.float64)
+    if tokenizer is not None and texts is not None:
+        return np.array([len(tokenizer.encode(t[0], add_special_tokens=False)) + 1 for t in texts], dtype=np.float64)
+    return None
+
+
+def _percent(values: np.ndarray) -> float:
+    return float(100.0 * values.mean())
+
+
+def navsim_summary(scored: Sequence[ScoredSample], best_of: int = 6, tokens: np.ndarray | None = None) -> dict:
+    """Numbers of the NAVSIM table (percent) for the first answer and the best-of-N oracle."""
+    counts = answers_per_sample(scored)
+    first = {key: answer_matrix(scored, key, 1)[:, 0] for key, _ in NAVSIM_COLUMNS}
+    valid = answer_matrix(scored, "length", 1)[:, 0] > 0
+    well_formed = answer_matrix(scored, "format", 1)[:, 0] > 0
+    summary: dict[str, Any] = {
+        "scenes": len(scored),
+        "answers_per_scene": {"min": int(counts.min()), "max": int(counts.max())},
+        "first_answer": {key: _percent(v) for key, v in first.items()},
+        "decodable_percent": _percent(valid),
+        "well_formed_percent": _percent(well_formed),
+        "traj_tokens_per_answer": float(answer_matrix(scored, "num_tokens", 1).mean()),
+        "tokens_per_answer": None if tokens is None else float(tokens.mean()),
+        "malformed_rule": "an answer without exactly 8 valid TRAJ tokens scores 0 on PDMS and every sub-metric",
+    }
+    if best_of > 1 and counts.min() >= best_of:
+        pdms = answer_matrix(scored, "pdm_score", best_of)  # [scenes, N]
+        pick = pdms.argmax(axis=1)  # first maximum on ties
+        rows = np.arange(len(scored))
+        summary["best_of_n"] = {
+            "n": best_of,
+            **{key: _percent(answer_matrix(scored, key, best_of)[rows, pick]) for key, _ in NAVSIM_COLUMNS},
+            "mean_of_n": _percent(pdms.mean(axis=1)),
+        }
+    elif best_of > 1:
+        summary["best_of_n"] = None
+        summary["best_of_n_missing"] = (
+            f"best-of-{best_of} needs {best_of} answers per scene; {(counts < best_of).sum()} of {len(scored)} "
+            f"scenes have fewer (min {counts.min()})"
+        )
+    return summary
+
+
+def navsim_table(summary: dict, name: str = "model") -> Table:
+    headers = ["Method", "Scenes"] + [label for _, label in NAVSIM_COLUMNS] + ["Decodable %", "Tokens/answer"]
+    tokens = summary["tokens_per_answer"]
+    rows = [[name, summary["scenes"], *(summary["first_answer"][k] for k, _ in NAVSIM_COLUMNS),
+             summary["decodable_percent"], tokens]]
+    best = summary.get("best_of_n")
+    if best:
+        rows.append([f"{name}-BoN{best['n']}", summary["scenes"], *(best[k] for k, _ in NAVSIM_COLUMNS), None, None])
+    notes = [
+        "PDMS and sub-metrics in %, mean over scenes (NAVSIM v1.1 PDM score).",
+        "Malformed answers (not exactly 8 valid TRAJ tokens) count as failures: PDMS and every sub-metric are 0.",
+        f"Well-formed answers (format rule): {summary['well_formed_percent']:.2f} %; "
+        f"TRAJ tokens per answer: {summary['traj_tokens_per_answer']:.2f}.",
+    ]
+    if best:
+        notes.append(f"BoN{best['n']}: per scene the answer with the highest PDMS among its first {best['n']} "
+                     f"(mean PDMS of those {best['n']}: {best['mean_of_n']:.2f}).")
+    elif summary.get("best_of_n_missing"):
+        notes.append(f"No best-of-N row: {summary['best_of_n_missing']}.")
+    if tokens is None:
+        notes.append("Tokens/answer unknown: give --tokenizer or a dump with num_tokens.")
+    return Table(headers, rows, notes)
+
+
+def waymo_summary(scored: Sequence[ScoredSample], tokens: np.ndarray | None = None) -> dict:
+    """Numbers of the WaymoE2E table: RFS per cluster, cluster average, frame mean, ADE@3 s / 5 s."""
+    rfs = answer_matrix(scored, "rfs", 1)[:, 0]  # [frames]
+    valid = answer_matrix(scored, "length", 1)[:, 0] > 0
+    ade3 = answer_matrix(scored, "ade_3s", 1)[:, 0]
+    ade5 = answer_matrix(scored, "ade_5s", 1)[:, 0]
+    cluster = np.array([str(s.extra_info.get("scenario_cluster") or "unknown") for s in scored])
+
+    def block(mask: np.ndarray) -> dict:
+        decodable = mask & valid
+        return {
+            "frames": int(mask.sum()),
+            "rfs": float(rfs[mask].mean()),
+            "ade_3s": float(ade3[decodable].mean()) if decodable.any() else None,
+            "ade_5s": float(ade5[decodable].mean()) if decodable.any() else None,
+            "decodable_percent": _percent(valid[mask]),
+        }
+
+    clusters = {name: block(cluster == name) for name in sorted(set(cluster.tolist()))}
+    return {
+        "frames": len(scored),
+        "clusters": clusters,
+        "average_score": float(np.mean([c["rfs"] for c in clusters.values()])),
+        "all_frames": block(np.ones(len(scored), dtype=bool)),
+        "tokens_per_answer": None if tokens is None else float(tokens.mean()),
+        "traj_tokens_per_answer": float(answer_matrix(scored, "num_tokens", 1).mean()),
+        "malformed_rule": "an answer without exactly 10 valid TRAJ tokens scores RFS 0; ADE averages decodable answers",
+    }
+
+
+def waymo_table(summary: dict) -> Table:
+    headers = ["Scenario cluster", "Frames", "RFS", "ADE@3s [m]", "ADE@5s [m]", "Decodable %"]
+    rows = [[name, c["frames"], c["rfs"], c["ade_3s"], c["ade_5s"], c["decodable_percent"]]
+            for name, c in summary["clusters"].items()]
+    everything = summary["all_frames"]
+    rows.append([f"Average score ({len(summary['clusters'])} clusters)", summary["frames"], summary["average_score"],
+                 None, None, None])
+    rows.append(["All frames", everything["frames"], everything["rfs"], everything["ade_3s"], everything["ade_5s"],
+                 everything["decodable_percent"]])
+    tokens = summary["tokens_per_answer"]
+    notes = [
+        "RFS: mean over the frames of each cluster; Average score: unweighted mean over the clusters present.",
+        "Malformed answers (not exactly 10 valid TRAJ tokens) count as failures with RFS 0; "
+        "ADE is averaged over decodable answers only.",
+        f"Tokens/answer: {'unknown' if tokens is None else f'{tokens:.2f}'}; "
+        f"TRAJ tokens per answer: {summary['traj_tokens_per_answer']:.2f}.",
+    ]
+    return Table(headers, rows, notes, digits=3)
+
+
+def per_sample_rows(scored: Sequence[ScoredSample], keys: Sequence[str], best_of: int = 1) -> Table:
+    """One CSV row per sample: the first answer's reward keys (and the best-of-N pick for NAVSIM)."""
+    headers = ["id", "answers", *keys]
+    rows = []
+    pick = None
+    if best_of > 1 and answers_per_sample(scored).min() >= best_of:
+        pick = answer_matrix(scored, "pdm_score", best_of).argmax(axis=1)
+        headers += ["bon_answer", *(f"bon_{k}" for k in keys)]
+    for i, s in enumerate(scored):
+        row = [s.key, len(s.results), *(s.results[0][k] for k in keys)]
+        if pick is not None:
+            row += [int(pick[i]), *(s.results[pick[i]][k] for k in keys)]
+        rows.append(row)
+    return Table(headers, rows, [])

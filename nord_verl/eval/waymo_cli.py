@@ -1,0 +1,34 @@
+"""`nord-verl eval-waymo DUMP`: RFS per scenario cluster, cluster average, ADE@3s / 5s as Markdown, CSV and JSON."""
+
+from __future__ import annotations
+
+import argparse
+
+from nord_verl.eval.common import add_common_arguments, load_tokenizer, run_eval, write_outputs
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_common_arguments(parser)
+
+
+def main(args: argparse.Namespace) -> int:
+    from nord_verl.eval.tables import per_sample_rows, token_counts, waymo_summary, waymo_table
+
+    out, info, (samples, scored) = run_eval(args, "waymo", {})
+    tokens = token_counts(scored, load_tokenizer(args), [s.texts for s in samples])
+    summary = {**info, **waymo_summary(scored, tokens)}
+    table = waymo_table(summary)
+    keys = ("score", "format", "length", "rfs", "rfs_normalized", "ade_3s", "ade_5s")
+    per_sample = per_sample_rows(scored, keys)
+    per_sample.headers.insert(1, "scenario_cluster")
+    for row, sample in zip(per_sample.rows, scored):
+        row.insert(1, sample.extra_info.get("scenario_cluster") or "unknown")
+    paths = write_outputs(out, "waymo", table, per_sample, summary)
+    print(table.markdown())
+    mismatch = info["dumped_vs_recomputed_reward"]
+    if mismatch and mismatch["over_1e-6"]:
+        print(f"warning: {mismatch['over_1e-6']} of {mismatch['answers']} dumped rewards differ from the recomputed "
+              f"ones (max {mismatch['max_abs_diff']:.3g}): different codebook?")
+    for path in paths:
+        print(f"wrote {path}")
+    return 0
