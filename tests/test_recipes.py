@@ -130,6 +130,7 @@ def test_sft_recipe_composes_against_sft_trainer_engine(benchmark: str) -> None:
     assert cfg.model.enable_gradient_checkpointing is True
     assert cfg.model.lora_rank == 0
     assert cfg.data.messages_key == "messages" and cfg.data.image_key == "images"
+    assert (cfg.data.custom_cls.path, cfg.data.custom_cls.name) == ("pkg://nord_verl.data.dataset", "NordSFTDataset")
     assert cfg.data.max_length >= 3 * 512 + 256
     assert cfg.trainer.test_freq == 50
 

@@ -52,6 +52,14 @@ data:
   # Dataloader worker processes per rank.
   num_workers: 4
 
+  # nord_verl's SFT dataset: verl's MultiTurnSFTDataset plus relative image paths and row checks.
+  custom_cls:
+    # Module of the dataset class, imported as a package module.
+    path: pkg://nord_verl.data.dataset
+
+    # Class name in that module.
+    name: NordSFTDataset
+
 # The Hugging Face checkpoint that is trained.
 model:
   # Checkpoint from `nord-verl prepare-checkpoint` (Qwen2.5-VL-3B-Instruct + TRAJ tokens); set MODEL_PATH.
