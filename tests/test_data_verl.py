@@ -305,3 +305,9 @@ def test_rl_parquet_with_inline_jpeg_bytes(world, tmp_path):
     images, _, _ = NordDrivingDataset._process_multi_modal_info([message], 14, rl_data_config())
     for image, camera in zip(images, CAMERAS):
         assert np.allclose(mean_colour(image), CAMERA_COLOURS[camera], atol=12)
+
+
+def test_verl_length_filter_measures_our_rows(world):
+    # the prompts are about 370 tokens with the byte-level test tokenizer and 6 image tokens
+    assert len(rl_dataset(world, filter_overlong_prompts=True, max_prompt_length=1024)) == 3
+    assert len(rl_dataset(world, filter_overlong_prompts=True, max_prompt_length=100)) == 0
