@@ -296,3 +296,21 @@ def test_score_navsim_cli_writes_rows_means_and_resumes(tmp_path, capsys):
     assert [json.loads(line) for line in output.read_text().splitlines()] == rows
     with pytest.raises(LookupError, match="no_such_scene"):
         main(["score-navsim", str(DATA / "scenes"), str(trajectories), "-o", str(tmp_path / "o.csv"), "--quiet", "--strict"])
+
+
+def test_score_navsim_cli_accepts_a_store_and_a_single_scene_file(tmp_path, capsys):
+    from nord_verl.cli import main
+    from nord_verl.scenes.store import write_scene_store
+
+    token, group = next(iter(by_scene().items()))
+    trajectories = tmp_path / "t.jsonl"
+    trajectories.write_text(json.dumps({"token": token, "poses": [c["poses"] for c in group]}) + "\n")
+    store = tmp_path / "s.store"
+    write_scene_store(store, [scene(token)])
+    outputs = []
+    for source in (store, DATA / "scenes" / f"{token}.json"):
+        out = tmp_path / f"{source.suffix[1:]}.csv"
+        assert main(["score-navsim", str(source), str(trajectories), "-o", str(out), "--quiet"]) == 0
+        outputs.append(out.read_text())
+    assert outputs[0] == outputs[1]
+    assert len(outputs[0].splitlines()) == 1 + len(group)

@@ -1,6 +1,7 @@
 """`nord-verl score-navsim SCENES TRAJECTORIES`: NAVSIM v1.1 PDM scores of trajectories.
 
-SCENES is a directory of nord scene v1 JSON files (``<token>.json``) or a scene store file.
+SCENES is a directory of nord scene v1 JSON files (``<token>.json``), one such file, or a
+scene store file.
 TRAJECTORIES is a JSONL file, one object per line::
 
     {"token": "1e14b33638449cdd", "poses": [[x, y, heading], ... 8 poses]}
@@ -38,7 +39,7 @@ MAX_ERRORS_SHOWN = 20
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
     parser.description = __doc__.split("\n", 2)[2]
-    parser.add_argument("scenes", metavar="SCENES", type=Path, help="directory of <token>.json scene records, or a scene store file")
+    parser.add_argument("scenes", metavar="SCENES", type=Path, help="directory of <token>.json scene records, one scene .json file, or a scene store file")
     parser.add_argument("trajectories", metavar="TRAJECTORIES", type=Path, help="JSONL: one {'token', 'poses'} object per line (poses [8, 3] or [G, 8, 3])")
     parser.add_argument("-o", "--output", type=Path, default=None, help="per-candidate results; .csv writes CSV, anything else JSONL (default: TRAJECTORIES with suffix .pdm.jsonl)")
     parser.add_argument("--resume", action="store_true", help="keep the rows already in OUTPUT and score only the lines not yet there")
@@ -97,13 +98,17 @@ def _invalid_row(line_number: int, token: Any, candidate: int, error: str) -> di
 
 
 class _SceneSource:
-    """Scenes by token from a directory of JSON files or a scene store."""
+    """Scenes by token from a directory of JSON files, one scene JSON file, or a scene store."""
 
     def __init__(self, path: Path):
         self.path = path
         self._store = None
         self._cache: dict[str, Scene] = {}
-        if path.is_file():
+        if path.is_file() and path.suffix == ".json":
+            scene = Scene.from_json(path)
+            self._cache[scene.token] = scene
+            self.path = path.parent
+        elif path.is_file():
             from nord_verl.scenes.store import SceneStore
 
             self._store = SceneStore.open(path)
