@@ -314,3 +314,17 @@ def test_score_navsim_cli_accepts_a_store_and_a_single_scene_file(tmp_path, caps
         outputs.append(out.read_text())
     assert outputs[0] == outputs[1]
     assert len(outputs[0].splitlines()) == 1 + len(group)
+
+
+def test_scene_caches_are_freed_with_the_scene():
+    import gc
+
+    from nord_verl.rewards.pdm import geometry, scorer
+
+    fresh = Scene.from_json(DATA / "scenes" / f"{cases()[0]['token']}.json")
+    pdm_score(fresh, np.array(cases()[0]["poses"]))
+    assert fresh in geometry._GEOMETRY_CACHE and fresh in scorer._REFERENCE_METRICS
+    before = len(geometry._GEOMETRY_CACHE), len(scorer._REFERENCE_CACHE)
+    del fresh
+    gc.collect()
+    assert (len(geometry._GEOMETRY_CACHE), len(scorer._REFERENCE_CACHE)) == (before[0] - 1, before[1] - 1)
