@@ -2,8 +2,8 @@
 
 A prompt is a single user turn: the three camera images (front-left, front, front-right), the
 past ego trajectory as trajectory tokens, the current velocity and acceleration, the driving
-command, and the request for N future tokens. No system turn, no reasoning (NoRD paper,
-SFT details). The assistant answer is the ground-truth future as a token string
+command, and the request for N future tokens. No system turn of our own (the chat template
+adds its default one), no reasoning (NoRD paper, SFT details). The assistant answer is the ground-truth future as a token string
 (:func:`answer_text`).
 
 Past tokens (NAVSIM 3 = 1.5 s, WaymoE2E 6 = 3 s). The last P past poses and the current pose
