@@ -128,6 +128,15 @@ def test_fast_matching_equals_brute_force(codebook: KDiscCodebook) -> None:
     assert np.array_equal(codebook.nearest_tokens(queries), codebook.nearest_tokens_brute_force(queries))
 
 
+def test_chunked_matching_equals_one_block(codebook: KDiscCodebook, monkeypatch: pytest.MonkeyPatch) -> None:
+    import nord_verl.trajectory.codebook as codebook_module
+
+    queries = codebook.poses[np.random.default_rng(6).integers(0, 2048, 3000), -1].astype(np.float64) + 0.02
+    whole = codebook.nearest_tokens(queries)
+    monkeypatch.setattr(codebook_module, "_QUERY_CHUNK", 128)
+    assert np.array_equal(codebook.nearest_tokens(queries), whole)
+
+
 def test_fast_encode_equals_brute_force_encode(codebook: KDiscCodebook) -> None:
     truth = np.concatenate([sample_trajectories(kind, 40, seed=8)[:, 1:][:, 4::5] for kind in KINDS])
     assert np.array_equal(codebook.encode(truth), codebook.encode(truth, brute_force=True))

@@ -43,6 +43,7 @@ DEFAULT_EPSILON = {2048: 0.035, 512: 0.1}  # [m] mean corner distance; see docs/
 _CANDIDATES = (8, 64)  # KD-tree neighbours re-ranked exactly per query, widened for uncertified queries
 _CERTIFY_SLACK = 1.0 - 1e-9  # float rounding between embedding and corner distances
 _BRUTE_FORCE_CHUNK = 256  # queries per brute-force block ([chunk, V] distances)
+_QUERY_CHUNK = 65536  # queries per KD-tree block
 
 
 @dataclass(frozen=True)
@@ -203,6 +204,10 @@ class KDiscCodebook:
         neighbours, and finally by brute force.
         """
         target_poses = np.asarray(target_poses, dtype=np.float64)
+        if len(target_poses) > _QUERY_CHUNK:  # bounds the [Q, k, 4, 2] candidate arrays
+            return np.concatenate(
+                [self.nearest_tokens(target_poses[lo : lo + _QUERY_CHUNK]) for lo in range(0, len(target_poses), _QUERY_CHUNK)]
+            )
         best = np.empty(len(target_poses), dtype=np.int64)
         pending = np.arange(len(target_poses))
         for k in _CANDIDATES:
