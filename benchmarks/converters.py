@@ -133,13 +133,20 @@ def bench_navsim(root: Path, n_logs: int, n_caches: int, workers: int) -> None:
     scenes = (root / "nav_out" / "logs_only" / "samples.jsonl").read_text().count("\n")
     print(f"NAVSIM: {n_logs} logs x 200 frames -> {scenes} samples: {scenes / logs_s:.0f} samples/s (--workers {workers}, no parquet)")
 
+    from nord_verl.scenes.metric_cache import metric_cache_paths
+
+    cache_files = sorted(str(p) for p in metric_cache_paths(cache).values())
+    start = time.perf_counter()
+    navsim_cli.build_store_part(navsim_cli.StoreTask(tuple(cache_files), str(root / "one_core.store"), False))
+    one_core_s = time.perf_counter() - start
     start = time.perf_counter()
     navsim_cli.main(parser.parse_args(base + ["--no-parquet", "--name", "with_cache", "--metric-cache", str(cache)]))
     total_s = time.perf_counter() - start
     store = root / "nav_out" / "with_cache" / "scenes.store"
     print(
-        f"  metric cache -> scene store: {n_caches / max(total_s - logs_s, 1e-9):.0f} scenes/s; "
-        f"store {store.stat().st_size / n_caches / 1e3:.1f} KB per scene (cache files {_folder_bytes(cache, '*/unknown/*/*.pkl') / n_caches / 1e3:.1f} KB)"
+        f"  metric cache -> scene store: {len(cache_files) / one_core_s:.0f} scenes/s on one core; whole command with "
+        f"--metric-cache {total_s:.1f} s; store {store.stat().st_size / n_caches / 1e3:.1f} KB per scene "
+        f"(cache files {_folder_bytes(cache, '*/unknown/*/*.pkl') / n_caches / 1e3:.1f} KB)"
     )
     start = time.perf_counter()
     navsim_cli.main(parser.parse_args(base + ["--name", "with_cache", "--metric-cache", str(cache)]))

@@ -107,15 +107,26 @@ class LogTask:
     part_path: str
     sensors_dir: str
     out_dir: str
-    scene_filter: SceneFilter
     past: int
     future: int
     copy_images: bool
     skip_corrupt: bool
 
 
+# The split's scene filter (navtrain lists ~100k tokens) reaches each worker once, not with every task.
+_SCENE_FILTER: SceneFilter | None = None
+
+
+def set_scene_filter(scene_filter: SceneFilter) -> None:
+    """Pool initializer: the scene filter :func:`convert_log` uses in this process."""
+    global _SCENE_FILTER
+    _SCENE_FILTER = scene_filter
+
+
 def convert_log(task: LogTask) -> dict:
     """Samples of one log, written to the part file (atomically); returns the part's content."""
+    if _SCENE_FILTER is None:
+        raise RuntimeError("convert_log needs set_scene_filter() first")
     counts: Counter = Counter()
     problems: list[str] = []
     samples: list[dict] = []
@@ -127,13 +138,13 @@ def convert_log(task: LogTask) -> dict:
         frames = []
         counts["unreadable_log"] += 1
         problems.append(str(e))
-    scenes = split_scenes(frames, task.scene_filter)
+    scenes = split_scenes(frames, _SCENE_FILTER)
     counts["scenes"] += len(scenes)
     out_dir = Path(task.out_dir)
     for token, window in scenes:
         try:
             sample = scene_to_sample(
-                token, window, task.scene_filter, Path(task.sensors_dir), past=task.past, future=task.future, source=task.log_path
+                token, window, _SCENE_FILTER, Path(task.sensors_dir), past=task.past, future=task.future, source=task.log_path
             )
         except SampleSkipped as e:
             counts[e.reason] += 1
@@ -194,17 +205,20 @@ def build_store_part(task: StoreTask) -> dict:
 
 
 @contextlib.contextmanager
-def _pool(workers: int, tasks: int):
+def _pool(workers: int, tasks: int, initializer=None, initargs=()):
+    """A process pool, or None (work in this process, after running the initializer) for one worker or task."""
     if workers <= 1 or tasks <= 1:
+        if initializer is not None:
+            initializer(*initargs)
         yield None
         return
-    with multiprocessing.get_context("fork").Pool(min(workers, tasks)) as pool:
+    with multiprocessing.get_context("fork").Pool(min(workers, tasks), initializer, initargs) as pool:
         yield pool
 
 
-def _run(function, tasks, workers: int, desc: str, progress: bool, unit: str, weight=lambda task: 1):
+def _run(function, tasks, workers: int, desc: str, progress: bool, unit: str, weight=lambda task: 1, initializer=None, initargs=()):
     bar = tqdm(total=sum(weight(t) for t in tasks), desc=desc, unit=unit, disable=not progress)
-    with _pool(workers, len(tasks)) as pool:
+    with _pool(workers, len(tasks), initializer, initargs) as pool:
         for task, result in zip(tasks, pool.imap(function, tasks) if pool else map(function, tasks)):
             bar.update(weight(task))
             yield result
@@ -256,12 +270,12 @@ def convert(args: argparse.Namespace) -> dict:
     if not logs:
         raise FileNotFoundError(f"--logs {args.logs}: no log pickle of split {name} found")
     tasks = [
-        LogTask(str(p), str(out_dir / "parts" / f"{p.stem}.json"), str(args.sensors), str(out_dir), scene_filter,
+        LogTask(str(p), str(out_dir / "parts" / f"{p.stem}.json"), str(args.sensors), str(out_dir),
                 args.past_frames, args.future_frames, args.copy_images, args.skip_corrupt)
         for p in logs
     ]
     todo = [t for t in tasks if not Path(t.part_path).is_file()]
-    list(_run(convert_log, todo, args.workers, f"logs {name}", progress, "log"))
+    list(_run(convert_log, todo, args.workers, f"logs {name}", progress, "log", initializer=set_scene_filter, initargs=(scene_filter,)))
 
     counts: Counter = Counter()
     problems: list[str] = []
@@ -385,4 +399,4 @@ def main(args: argparse.Namespace) -> int:
     return 0
 
 
-__all__ = ["add_arguments", "attach_scene_store", "build_store_part", "convert", "convert_log", "main"]
+__all__ = ["add_arguments", "attach_scene_store", "build_store_part", "convert", "convert_log", "main", "set_scene_filter"]
