@@ -187,7 +187,7 @@ class KDiscCodebook:
 
     # ------------------------------------------------------------------ encode
 
-    def _tree_query(self):
+    def _embedding_tree(self):
         if self._tree is None:
             from scipy.spatial import cKDTree
 
@@ -224,7 +224,7 @@ class KDiscCodebook:
 
     def _nearest_among_neighbours(self, target_poses: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Best of the k embedding-nearest tokens [Q], and whether it is provably the global best [Q]."""
-        distance_e, candidates = self._tree_query().query(self.box.embedding(target_poses), k=k)  # [Q, k]
+        distance_e, candidates = self._embedding_tree().query(self.box.embedding(target_poses), k=k)  # [Q, k]
         target_corners = self.box.corners(target_poses)  # [Q, 4, 2]
         distance = summed_corner_distance(self._arrays.end_corners[candidates], target_corners[:, None])  # [Q, k]
         best_distance = distance.min(axis=1)
