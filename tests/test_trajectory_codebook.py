@@ -201,6 +201,13 @@ def test_build_fills_an_exhausted_pool_by_farthest_point_sampling(small_logs: np
     assert np.array_equal(codebook.encode(codebook.decode_2hz(ids)), ids)
 
 
+def test_build_refuses_too_few_distinct_segments() -> None:
+    logs = np.zeros((50, 11, 3))
+    logs[:25, :, 0] = np.arange(11) * 0.5  # two distinct segments: standing and 5 m/s
+    with pytest.warns(UserWarning), pytest.raises(ValueError, match="distinct"):
+        KDiscCodebook.build(logs, vocab_size=8, epsilon=0.05, progress=False)
+
+
 def test_heading_mean_is_circular() -> None:
     segments = np.zeros((2, 6, 3))
     segments[0, 1:, 2] = np.pi - 0.01

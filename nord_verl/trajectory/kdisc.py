@@ -118,6 +118,10 @@ def kdisc_cluster(
             nearest = cKDTree(token_embedding).query(embedding, k=1)[0]  # [M]
             while n_tokens < vocab_size:
                 pick = int(np.argmax(nearest))
+                if nearest[pick] == 0.0:
+                    raise ValueError(
+                        f"the segments hold only {n_tokens} distinct final poses; cannot make {vocab_size} distinct tokens"
+                    )
                 tokens[n_tokens] = segments[pick]
                 disc_sizes[n_tokens] = 1
                 np.minimum(nearest, np.linalg.norm(embedding - embedding[pick], axis=1), out=nearest)
