@@ -139,6 +139,22 @@ def test_convert_navsim_end_to_end(tmp_path):
     assert sorted(r["extra_info"]["scene_token"] for r in rl) == sorted(t for _, t in CACHE_TOKENS.values())
     assert all(r["extra_info"]["scene_store"] == str((out / "scenes.store").resolve()) for r in rl)
 
+    # The NAVSIM reward finds the scene through the row's extra_info and reproduces the official scores.
+    from nord_verl.rewards.navsim import navsim_driving_scores
+
+    with (DATA / "cases.jsonl").open() as f:
+        cases = [c for c in map(json.loads, f) if c["token"] in {r["extra_info"]["scene_token"] for r in rl}]
+    for row in rl:
+        mine = [c for c in cases if c["token"] == row["extra_info"]["scene_token"]]
+        poses_10hz = np.zeros((len(mine), 40, 3))
+        poses_10hz[:, 4::5] = [c["poses"] for c in mine]
+        scores = navsim_driving_scores(poses_10hz, row["reward_model"]["ground_truth"], row["extra_info"])
+        for case, score in zip(mine, scores):
+            assert score["pdm_score"] == pytest.approx(case["score"], rel=1e-6, abs=1e-9)
+            assert (score["nc"], score["dac"], score["ttc"]) == (
+                case["no_at_fault_collisions"], case["drivable_area_compliance"], case["time_to_collision_within_bound"]
+            )
+
     assert navsim_cli.main(args) == 0  # resume: nothing to redo
     assert json.loads((out / "report.json").read_text())["logs_converted_now"] == 0
 

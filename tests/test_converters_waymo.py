@@ -325,7 +325,13 @@ def test_convert_waymo_end_to_end(tmp_path):
     import pyarrow.parquet as pq
 
     rl = pq.read_table(split / "rl-00000.parquet").to_pylist()
-    assert rl[0]["reward_model"]["ground_truth"]["rater_scores"] == [9.0, 4.0]
+    truth = rl[0]["reward_model"]["ground_truth"]
+    assert truth["rater_scores"] == [9.0, 4.0]
+    from nord_verl.rewards.rfs import rater_feedback_score
+
+    # Driving the first rater's trajectory scores its rating; standing still is floored at 4.
+    assert rater_feedback_score(np.array(truth["rater_trajs"][0]), truth["rater_trajs"], truth["rater_scores"], truth["init_speed"]) == 9.0
+    assert rater_feedback_score(np.zeros((20, 2)), truth["rater_trajs"], truth["rater_scores"], truth["init_speed"]) == 4.0
     sft = pq.read_table(split / "sft-00000.parquet").to_pylist()
     assert len(sft) == 8 and sft[0]["messages"][-1]["content"].count("TRAJ_") == 10
     assert all((split / image["image"]).is_file() for image in sft[0]["images"])
