@@ -110,10 +110,6 @@ class Scene:
         return ~np.isnan(self.object_boxes[..., 0])
 
     @cached_property
-    def object_type_ids(self) -> np.ndarray:  # [N] nuPlan TrackedObjectType values
-        return np.array([OBJECT_TYPES[t] for t in self.object_types], dtype=np.int64)
-
-    @cached_property
     def object_is_agent(self) -> np.ndarray:  # [N] bool: nuPlan `Agent` (else StaticObject)
         return np.array([t in AGENT_OBJECT_TYPES for t in self.object_types], dtype=bool)
 
@@ -135,10 +131,6 @@ class Scene:
         present = self.object_present
         polygons[present] = shapely.polygons(self.object_corners[present])
         return polygons
-
-    @cached_property
-    def map_layer_ids(self) -> np.ndarray:  # [M] nuPlan SemanticMapLayer values
-        return np.array([MAP_LAYERS[layer] for layer in self.map_layers], dtype=np.int64)
 
     # ----------------------------------------------------------------- JSON
     @classmethod
