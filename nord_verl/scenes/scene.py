@@ -78,6 +78,8 @@ class Scene:
 
     Objects are stored track-major: ``object_boxes[i, k]`` is the box of track i in frame k
     as (x, y, heading, length, width) of the box centre, NaN where the track is absent.
+    Treat the arrays as read-only: derived views (polygons) and the scorer's per-scene
+    caches are computed from them once.
     """
 
     token: str
