@@ -238,6 +238,12 @@ def _check_settings(out_dir: Path, settings: dict) -> None:
 
 def convert(args: argparse.Namespace) -> dict:
     """Run the conversion; returns the report."""
+    for flag, value in (("--workers", args.workers), ("--cache-chunk-size", args.cache_chunk_size), ("--shard-size", args.shard_size),
+                        ("--future-frames", args.future_frames)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if args.past_frames < 0:
+        raise ValueError(f"--past-frames must be >= 0, got {args.past_frames}")
     scene_filter = SceneFilter.from_yaml(args.split_yaml)
     name = args.name or args.split_yaml.stem
     out_dir = args.out / name

@@ -148,8 +148,19 @@ def _pool(workers: int, tasks: int):
         yield pool
 
 
+def check_args(args: argparse.Namespace) -> None:
+    if not 0.0 <= args.keep_fraction <= 1.0:
+        raise ValueError(f"--keep-fraction must be in [0, 1], got {args.keep_fraction}")
+    for flag, value in (("--workers", args.workers), ("--chunk-size", args.chunk_size), ("--shard-size", args.shard_size)):
+        if value < 1:
+            raise ValueError(f"{flag} must be >= 1, got {value}")
+    if args.min_past_poses < 0:
+        raise ValueError(f"--min-past-poses must be >= 0, got {args.min_past_poses}")
+
+
 def convert(args: argparse.Namespace) -> dict[str, dict]:
     """Run the conversion; returns the report per split."""
+    check_args(args)
     files = expand_inputs(args.tfrecords)
     clusters = load_clusters(args.scenario_clusters)
     progress = not args.no_progress
