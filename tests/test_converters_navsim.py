@@ -178,6 +178,22 @@ def test_paper_sets_split_sft_80_20(tmp_path):
     assert rows == {"sft_train": 6, "sft_val": 2}
 
 
+@pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
+def test_damaged_metric_cache_file(tmp_path, capsys):
+    import shutil
+
+    _make_dataset(tmp_path)
+    cache = tmp_path / "metric_cache"
+    shutil.copytree(CACHE, cache)
+    damaged = cache / "synthetic_curve/unknown/17365788e1392f38/metric_cache.pkl"
+    damaged.write_bytes(b"\xfd7zXZ\x00 not really")
+    assert navsim_cli.main(_args(tmp_path, metric_cache=cache, no_parquet=True, name="a")) == 1
+    assert f"{damaged}: not an lzma file" in capsys.readouterr().err
+    assert navsim_cli.main(_args(tmp_path, metric_cache=cache, no_parquet=True, name="b", skip_corrupt=True)) == 0
+    report = json.loads((tmp_path / "out" / "b" / "report.json").read_text())
+    assert report["samples_with_scene"] == 1 and len(report["cache_problems"]) == 1
+
+
 class _Evil:
     def __reduce__(self):
         import subprocess

@@ -338,7 +338,9 @@ def test_convert_waymo_end_to_end(tmp_path):
 
     # Resume: nothing is converted again; other settings are refused.
     assert waymo_cli.main(args) == 0
-    assert json.loads((split / "report.json").read_text())["chunks_converted_now"] == 0
+    resumed = json.loads((split / "report.json").read_text())
+    assert resumed["chunks_converted_now"] == 0
+    assert resumed["samples"] == 8 and resumed["skipped"]["short_history"] == 1 and resumed["samples_with_raters"] == 1
     assert waymo_cli.main(_args(tfrecords=[str(tmp_path / "in")], out=out, chunk_size=3, keep_fraction=0.5)) == 1
 
 

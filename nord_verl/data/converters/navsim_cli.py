@@ -200,8 +200,14 @@ def build_store_part(task: StoreTask) -> dict:
                 if not task.skip_corrupt:
                     raise
                 problems.append(str(e))
-        count = len(writer)
-    return {"part": task.part_path, "scenes": count, "problems": problems}
+        result = {"part": task.part_path, "scenes": len(writer), "problems": problems}
+        # Before the part appears (its existence marks the chunk as done).
+        _write_json_atomic(_problems_path(task.part_path), result)
+    return result
+
+
+def _problems_path(part_path: str) -> Path:
+    return Path(part_path + ".problems.json")
 
 
 @contextlib.contextmanager
@@ -333,9 +339,9 @@ def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, o
             for chunk in chunks
         ]
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
-        for result in _run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)):
-            report.setdefault("cache_problems", []).extend(result["problems"])
+        list(_run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)))
         merge_scene_stores(store_path, [t.part_path for t in tasks])
+        report["cache_problems"] = [p for t in tasks for p in json.loads(_problems_path(t.part_path).read_text())["problems"]]
     in_store = set(_store_tokens(store_path) or ())
     without = [t for t in tokens if t not in in_store]
     reference = args.scene_store_ref or str(store_path.resolve())

@@ -307,11 +307,18 @@ def convert_chunk(task: ChunkTask) -> ChunkResult:
         result.samples += 1
         result.with_raters += sample.scene is not None
     part = Path(task.part_path)
-    part.parent.mkdir(parents=True, exist_ok=True)
-    tmp = part.with_name(f".{part.name}.{os.getpid()}.tmp")
-    tmp.write_text("".join(line + "\n" for line in lines))
-    os.replace(tmp, part)
+    # The counts first: the part file's existence is what marks the chunk as done.
+    done = {"frames": result.frames, "samples": result.samples, "with_raters": result.with_raters,
+            "counts": dict(result.counts), "problems": result.problems}
+    _write_atomic(counts_path(part), json.dumps(done).encode())
+    _write_atomic(part, "".join(line + "\n" for line in lines).encode())
     return result
+
+
+def counts_path(part_path: str | Path) -> Path:
+    """Where the counts of a chunk's conversion are kept next to its part file."""
+    part_path = Path(part_path)
+    return part_path.with_name(part_path.name + ".counts.json")
 
 
 __all__ = [

@@ -30,7 +30,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from nord_verl.data.converters.tfrecord import TFRecordError, TFRecordStats, index_records
-from nord_verl.data.converters.waymo import ChunkTask, convert_chunk
+from nord_verl.data.converters.waymo import ChunkTask, convert_chunk, counts_path
 
 SPLIT_PREFIXES = {"training": "training", "train": "training", "val": "val", "validation": "val", "test": "test"}
 SHARD_PATTERN = re.compile(r"\.tfrecord(-\d{5}-of-\d{5})?$")
@@ -170,6 +170,10 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
 
     reports: dict[str, dict] = {}
     for split, split_files in by_split.items():
+        names = [p.name for p in split_files]
+        clashes = sorted({n for n in names if names.count(n) > 1})
+        if clashes:
+            raise ValueError(f"split {split}: several input files are named {clashes}; their outputs would collide")
         split_dir = args.out / split
         settings = {
             "keep_fraction": args.keep_fraction,
@@ -198,34 +202,36 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
                     )
                 )
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
-        counts: Counter = Counter()
-        problems: list[str] = list(stats.problems)
-        frames = samples = with_raters = 0
         bar = tqdm(total=sum(len(t.locations) for t in todo), desc=f"convert {split}", unit="frame", disable=not progress)
+        samples_now = 0
         with _pool(args.workers, len(todo)) as pool:
             for result in pool.imap_unordered(convert_chunk, todo) if pool else map(convert_chunk, todo):
-                frames += result.frames
-                samples += result.samples
-                with_raters += result.with_raters
-                counts.update(result.counts)
-                problems.extend(result.problems)
+                samples_now += result.samples
                 bar.update(result.frames + result.counts["corrupt_record"])
-                bar.set_postfix(samples=samples)
+                bar.set_postfix(samples=samples_now)
         bar.close()
 
+        counts: Counter = Counter()
+        problems: list[str] = list(stats.problems)
+        frames = with_raters = 0
         sample_lines = []
         for task in tasks:
+            done = json.loads(counts_path(task.part_path).read_text())
+            frames += done["frames"]
+            with_raters += done["with_raters"]
+            counts.update(done["counts"])
+            problems.extend(done["problems"])
             sample_lines.extend(Path(task.part_path).read_text().splitlines())
         (split_dir / "samples.jsonl").write_text("".join(line + "\n" for line in sample_lines))
         report = {
             "split": split,
             "files": [str(p) for p in split_files],
             "records": stats.records,
+            "frames_decoded": frames,
             "chunks": len(tasks),
             "chunks_converted_now": len(todo),
-            "frames_converted_now": frames,
             "samples": len(sample_lines),
-            "samples_with_raters_converted_now": with_raters,
+            "samples_with_raters": with_raters,
             "skipped": {**dict(counts), "corrupt_record": counts["corrupt_record"] + stats.corrupt, "truncated_file": stats.truncated},
             "problems": problems[:50],
         }
