@@ -153,7 +153,7 @@ def test_every_yaml_key_has_a_comment(path: Path) -> None:
     assert yaml_keys_without_comment(path) == []
 
 
-SCRIPTS = sorted(RECIPES.glob("*/*.sh"))
+SCRIPTS = sorted(RECIPES.glob("*/*.sh")) + [REPO / "examples" / "gpu_smoke.sh"]
 
 
 @pytest.mark.parametrize("script", SCRIPTS, ids=lambda p: f"{p.parent.name}/{p.name}")
@@ -165,26 +165,38 @@ def test_script_syntax_and_style(script: Path) -> None:
     assert '"$@"' in text or "${1:?" in text
 
 
-def record_launch(script: Path, tmp_path: Path, env: dict[str, str]) -> list[str]:
-    """Run ``script`` with stub ``torchrun`` and ``python3 -m verl...`` that write their argv, one per line.
-
-    Any other ``python3`` call (the shard-list helper) runs the real interpreter.
-    """
+def record_calls(script: Path, tmp_path: Path, env: dict[str, str], args: tuple[str, ...] = ("trainer.project_name=from_cli",)) -> list[list[str]]:
+    """Run ``script`` with stubs for ``torchrun``, ``python3 -m verl.*`` and ``python3 -m nord_verl.cli``;
+    returns the argv of every stubbed call. Other ``python3`` calls (helpers) run the real interpreter."""
     bin_dir = tmp_path / "bin"
     bin_dir.mkdir(exist_ok=True)
-    record = shlex.quote(str(tmp_path / "argv.txt"))
-    (bin_dir / "torchrun").write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" "$@" > {record}\n')
+    record = tmp_path / "calls.txt"
+    quoted = shlex.quote(str(record))
+    (bin_dir / "torchrun").write_text(f'#!/usr/bin/env bash\nprintf "%s\\n" torchrun "$@" ---- >> {quoted}\n')
     (bin_dir / "python3").write_text(
         "#!/usr/bin/env bash\n"
-        f'if [[ "$1" == -m && "$2" == verl.* ]]; then printf "%s\\n" "$@" > {record}; exit 0; fi\n'
+        f'if [[ "$1" == -m && ( "$2" == verl.* || "$2" == nord_verl.cli ) ]]; then '
+        f'printf "%s\\n" "$@" ---- >> {quoted}; exit 0; fi\n'
         f'exec {shlex.quote(sys.executable)} "$@"\n'
     )
     for name in ("python3", "torchrun"):
         (bin_dir / name).chmod(0o755)
     run_env = {**os.environ, **env, "PATH": f"{bin_dir}{os.pathsep}{os.environ['PATH']}", "HOME": str(tmp_path)}
-    subprocess.run(["bash", str(script), "trainer.project_name=from_cli"], check=True, env=run_env,
-                   capture_output=True)
-    return (tmp_path / "argv.txt").read_text().splitlines()
+    subprocess.run(["bash", str(script), *args], check=True, env=run_env, capture_output=True)
+    calls, current = [], []
+    for line in record.read_text().splitlines():
+        if line == "----":
+            calls.append(current)
+            current = []
+        else:
+            current.append(line)
+    return calls
+
+
+def record_launch(script: Path, tmp_path: Path, env: dict[str, str]) -> list[str]:
+    """The argv of the one launch a recipe script makes (torchrun's own name dropped)."""
+    (call,) = record_calls(script, tmp_path, env)
+    return call[1:] if call[0] == "torchrun" else call
 
 
 def split_hydra_argv(argv: list[str]) -> tuple[Path, str, list[str]]:
@@ -268,3 +280,27 @@ def test_main_ppo_entry_point_resolves_recipe() -> None:
 
 def test_shared_helpers_parse() -> None:
     subprocess.run(["bash", "-n", str(RECIPES / "common.sh")], check=True)
+
+
+def test_gpu_smoke_script_overrides_compose(tmp_path: Path) -> None:
+    """examples/gpu_smoke.sh: its SFT and RL overrides compose against the recipes and verl."""
+    out = tmp_path / "smoke"
+    out.mkdir()
+    inputs = {name: f"['{out}/data/{name}-00000.parquet']" for name in ("sft_train", "sft_val", "rl_train", "rl_val")}
+    (out / "smoke_inputs.json").write_text(json.dumps({**inputs, "model": str(out / "model")}))
+    calls = record_calls(REPO / "examples" / "gpu_smoke.sh", tmp_path, {"OUT": str(out), "ALGO": "grpo"}, ())
+    modules = [c[c.index("-m") + 1] for c in calls]
+    assert modules == ["nord_verl.cli", "verl.trainer.sft_trainer", "verl.model_merger", "verl.trainer.main_ppo",
+                       "nord_verl.cli", "nord_verl.cli"]
+    _, sft_name, sft_overrides = split_hydra_argv(calls[1])
+    sft = compose_recipe("navsim", sft_name, sft_overrides)
+    assert sft.trainer.total_training_steps == 4 and list(sft.data.train_files) == [f"{out}/data/sft_train-00000.parquet"]
+    merge = calls[2]
+    assert merge[merge.index("--local_dir") + 1] == f"{out}/sft/global_step_4"
+    _, rl_name, rl_overrides = split_hydra_argv(calls[3])
+    rl = compose_recipe("navsim", rl_name, rl_overrides)
+    validate_like_main_ppo(rl)
+    assert rl.algorithm.adv_estimator == "grpo" and rl.actor_rollout_ref.model.path == f"{out}/sft_hf"
+    assert rl.actor_rollout_ref.rollout.n == 8 and rl.trainer.n_gpus_per_node == 1
+    assert calls[4][2:4] == ["analyze-difficulty", f"{out}/rl_grpo/rollouts"]
+    assert calls[5][2:4] == ["eval-navsim", f"{out}/rl_grpo/validation"]

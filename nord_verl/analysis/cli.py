@@ -129,6 +129,9 @@ def main(args: argparse.Namespace) -> int:
 
     pol = summary["polarisation"]["before"]
     print(f"{summary['responses']} responses, {summary['groups']} groups, steps {summary['steps'][0]}..{summary['steps'][-1]}")
+    evolution = summary["evolution"]
+    for step, mean, std in zip(evolution["steps"], evolution["mean_group_mean"], evolution["mean_group_std"]):
+        print(f"  step {step}: mean {args.field} {mean:.4f}, mean group std {std:.4f}")
     for name, region in pol["regions"].items():
         print(f"  steps {pol['steps']}: {name:>16}: {region['fraction']:6.1%} of groups, mean std {region['mean_std']:.3f}")
     tertiles = summary["tertile_improvement"]
