@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from nord_verl.data.converters import navsim_cli
-from nord_verl.data.converters.openscene import SceneFilter, load_log, relative_poses, split_scenes, yaw_from_quaternion
+from nord_verl.data.converters.openscene import LogFormatError, SceneFilter, load_log, relative_poses, split_scenes, yaw_from_quaternion
 from nord_verl.data.converters.synthetic import ArcMotion, synthetic_openscene_log, write_openscene_log
 from nord_verl.scenes.metric_cache import read_metric_cache
 from nord_verl.scenes.safe_pickle import DisallowedPickleError
@@ -214,3 +214,6 @@ def test_log_with_a_disallowed_class_is_refused(tmp_path, capsys):
     assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True, skip_corrupt=True, name="skip")) == 0
     report = json.loads((tmp_path / "out" / "skip" / "report.json").read_text())
     assert report["skipped"]["unreadable_log"] == 1 and report["samples"] == 6
+    bad.write_bytes(pickle.dumps(logs["log_a"], protocol=2)[:-50])  # a truncated copy
+    with pytest.raises(LogFormatError, match=r"log_b\.pkl: not a readable log pickle"):
+        load_log(bad)

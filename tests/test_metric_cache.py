@@ -192,3 +192,6 @@ def test_not_a_metric_cache_is_a_clear_error(tmp_path):
     path.write_bytes(b"not lzma")
     with pytest.raises(MetricCacheError, match="not an lzma file"):
         read_metric_cache(path)
+    path.write_bytes(lzma.compress(pickle.dumps(list(range(1000)))[:-300]))
+    with pytest.raises(MetricCacheError, match=f"{path}: not a readable pickle"):
+        read_metric_cache(path)

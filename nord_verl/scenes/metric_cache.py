@@ -21,6 +21,7 @@ import csv
 import lzma
 import math
 import os
+import pickle
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -28,7 +29,7 @@ from typing import Any
 import numpy as np
 import shapely
 
-from nord_verl.scenes.safe_pickle import PickleRecord, safe_load
+from nord_verl.scenes.safe_pickle import DisallowedPickleError, PickleRecord, safe_load
 from nord_verl.scenes.scene import (
     DEFAULT_OBJECT_HEIGHT,
     MAP_LAYERS,
@@ -62,6 +63,10 @@ def load_metric_cache(path: str | os.PathLike) -> PickleRecord:
             cache = safe_load(f, record_modules=RECORD_MODULES, source=str(path))
     except lzma.LZMAError as e:
         raise MetricCacheError(f"{path}: not an lzma file ({e})") from None
+    except DisallowedPickleError:
+        raise
+    except (pickle.UnpicklingError, EOFError, TypeError, ValueError, IndexError) as e:
+        raise MetricCacheError(f"{path}: not a readable pickle ({type(e).__name__}: {e})") from None
     if not isinstance(cache, PickleRecord) or cache.name != "MetricCache":
         raise MetricCacheError(f"{path}: top-level object is {type(cache).__name__}, expected navsim MetricCache")
     return cache

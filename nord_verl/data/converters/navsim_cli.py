@@ -42,6 +42,7 @@ from nord_verl.data.converters.openscene import (
 )
 from nord_verl.data.sample import DrivingSample, NavsimSceneRef
 from nord_verl.scenes.metric_cache import MetricCacheError, metric_cache_paths, read_metric_cache
+from nord_verl.scenes.scene import SceneFormatError
 from nord_verl.scenes.safe_pickle import DisallowedPickleError
 from nord_verl.scenes.store import SceneStore, SceneStoreError, SceneStoreWriter, merge_scene_stores
 
@@ -132,7 +133,7 @@ def convert_log(task: LogTask) -> dict:
     samples: list[dict] = []
     try:
         frames = load_log(task.log_path)
-    except (LogFormatError, DisallowedPickleError, OSError, EOFError, ValueError) as e:
+    except (LogFormatError, DisallowedPickleError, OSError) as e:
         if not task.skip_corrupt:
             raise
         frames = []
@@ -196,7 +197,7 @@ def build_store_part(task: StoreTask) -> dict:
         for path in task.paths:
             try:
                 writer.add(read_metric_cache(path))
-            except (MetricCacheError, DisallowedPickleError, OSError, EOFError, ValueError) as e:
+            except (MetricCacheError, DisallowedPickleError, SceneFormatError, OSError) as e:
                 if not task.skip_corrupt:
                     raise
                 problems.append(str(e))

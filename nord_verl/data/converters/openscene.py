@@ -19,6 +19,7 @@ not in the split's token list. A sample takes from its scene:
 from __future__ import annotations
 
 import os
+import pickle
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,7 +28,7 @@ from typing import Any
 import numpy as np
 
 from nord_verl.data.sample import CAMERAS, DrivingSample, command_from_navsim
-from nord_verl.scenes.safe_pickle import safe_load
+from nord_verl.scenes.safe_pickle import DisallowedPickleError, safe_load
 
 CAMERA_FOR_SLOT = dict(zip(CAMERAS, ("CAM_L0", "CAM_F0", "CAM_R0")))  # sample slot -> OpenScene camera
 FRAME_KEYS = (
@@ -109,7 +110,12 @@ def load_log(path: str | os.PathLike) -> list[dict[str, Any]]:
     """The frame dicts of one log pickle (allow-listed unpickling; plain containers and numpy only)."""
     path = Path(path)
     with path.open("rb") as f:
-        frames = safe_load(f, source=str(path))
+        try:
+            frames = safe_load(f, source=str(path))
+        except DisallowedPickleError:
+            raise
+        except (pickle.UnpicklingError, EOFError, TypeError, ValueError, IndexError) as e:
+            raise LogFormatError(f"{path}: not a readable log pickle ({type(e).__name__}: {e})") from None
     if not isinstance(frames, list):
         raise LogFormatError(f"{path}: expected a list of frame dicts, got {type(frames).__name__}")
     for i, frame in enumerate(frames):
