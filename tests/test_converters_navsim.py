@@ -214,6 +214,9 @@ def test_log_with_a_disallowed_class_is_refused(tmp_path, capsys):
     assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True, skip_corrupt=True, name="skip")) == 0
     report = json.loads((tmp_path / "out" / "skip" / "report.json").read_text())
     assert report["skipped"]["unreadable_log"] == 1 and report["samples"] == 6
-    bad.write_bytes(pickle.dumps(logs["log_a"], protocol=2)[:-50])  # a truncated copy
-    with pytest.raises(LogFormatError, match=r"log_b\.pkl: not a readable log pickle"):
-        load_log(bad)
+    for protocol in (2, 5):  # protocol 2: bytes via _codecs.encode; 5: out-of-frame buffers
+        bad.write_bytes(pickle.dumps(logs["log_a"], protocol=protocol))
+        assert [f["token"] for f in load_log(bad)] == [f["token"] for f in logs["log_a"]]
+        bad.write_bytes(pickle.dumps(logs["log_a"], protocol=protocol)[:-50])  # a truncated copy
+        with pytest.raises(LogFormatError, match=r"log_b\.pkl: not a readable log pickle"):
+            load_log(bad)

@@ -5,7 +5,8 @@ OpenScene logs) are never read with ``pickle.load``. :func:`safe_load` resolves 
 
 * the numpy reconstruction helpers (arrays, scalars, dtypes; numpy 1 ``numpy.core`` and
   numpy 2 ``numpy._core`` names), ``shapely.io.from_wkb`` (shapely ≥ 2 geometry), a few
-  harmless builtins, and ``pathlib`` paths (as :class:`pathlib.PurePosixPath`);
+  harmless builtins, ``_codecs.encode`` (bytes in protocol 0-2 pickles) and ``pathlib``
+  paths (as :class:`pathlib.PurePosixPath`);
 * classes from the module prefixes the caller names (``record_modules``; for a metric
   cache ``nuplan.`` and ``navsim.``): these become :class:`PickleRecord` subclasses that
   only store their constructor arguments and state. No code of the original class runs,
@@ -17,6 +18,7 @@ pdm_score.md §10.1 describes the stub pattern this implements.
 
 from __future__ import annotations
 
+import codecs
 import io
 import pathlib
 import pickle
@@ -104,6 +106,7 @@ SAFE_GLOBALS: dict[tuple[str, str], Any] = {
     ("builtins", "complex"): complex,
     ("builtins", "bytearray"): bytearray,
     ("collections", "OrderedDict"): OrderedDict,
+    ("_codecs", "encode"): codecs.encode,  # how protocol 0-2 pickles store bytes (numpy array data)
     **{(module, name): pathlib.PurePosixPath for module in ("pathlib", "pathlib._local") for name in ("PosixPath", "PurePosixPath", "Path")},
 }
 
