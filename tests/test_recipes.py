@@ -206,23 +206,35 @@ def split_hydra_argv(argv: list[str]) -> tuple[Path, str, list[str]]:
     return config_path, config_name, overrides
 
 
-def fake_data(tmp_path: Path, benchmark: str, names: tuple[str, str]) -> Path:
-    """``~/data/nord/<benchmark>`` with ``names[0]`` as two shards + manifest, ``names[1]`` as one file."""
-    data = tmp_path / "data" / "nord" / benchmark
-    data.mkdir(parents=True)
-    shards = [f"{names[0]}-{i:05d}.parquet" for i in range(2)]
+# benchmark -> where the scripts look for (train, val) parquet by default: (sub-folder, name)
+DEFAULT_DATA = {
+    ("navsim", "rl"): (("navtrain", "rl"), ("navtest", "rl")),
+    ("navsim", "sft"): (("navtrain", "sft_train"), ("navtrain", "sft_val")),
+    ("waymo", "rl"): (("val", "rl_train"), ("val", "rl_val")),
+    ("waymo", "sft"): (("training", "sft_train"), ("training", "sft_val")),
+}
+
+
+def fake_data(tmp_path: Path, benchmark: str, stage: str) -> tuple[list[str], list[str]]:
+    """Empty parquet files where the scripts look by default: the train set as two shards plus a
+    manifest, the val set as one plain ``<name>.parquet``. Returns both file lists."""
+    (train_dir, train_name), (val_dir, val_name) = DEFAULT_DATA[(benchmark, stage)]
+    root = tmp_path / "data" / "nord" / benchmark
+    (root / train_dir).mkdir(parents=True, exist_ok=True)
+    (root / val_dir).mkdir(parents=True, exist_ok=True)
+    shards = [f"{train_name}-{i:05d}.parquet" for i in range(2)]
     for shard in shards:
-        (data / shard).touch()
-    (data / f"{names[0]}.shards.json").write_text(json.dumps({"shards": shards}))
-    (data / f"{names[1]}.parquet").touch()
-    return data
+        (root / train_dir / shard).touch()
+    (root / train_dir / f"{train_name}.shards.json").write_text(json.dumps({"shards": shards}))
+    (root / val_dir / f"{val_name}.parquet").touch()
+    return [str(root / train_dir / s) for s in shards], [str(root / val_dir / f"{val_name}.parquet")]
 
 
 @pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
 @pytest.mark.parametrize("algo", ["dr_grpo", "grpo"])
 def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) -> None:
     paper = BENCHMARKS[benchmark]
-    data = fake_data(tmp_path, benchmark, ("rl_train", "rl_val"))
+    train, val = fake_data(tmp_path, benchmark, "rl")
     argv = record_launch(RECIPES / benchmark / paper["script"], tmp_path, {"ALGO": algo})
     assert argv[:2] == ["-m", "verl.trainer.main_ppo"]
     config_path, config_name, overrides = split_hydra_argv(argv)
@@ -232,8 +244,7 @@ def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) 
     validate_like_main_ppo(cfg)
     assert cfg.algorithm.adv_estimator == algo
     assert cfg.actor_rollout_ref.model.path == f"{tmp_path}/models/nord_{benchmark}_sft"
-    assert list(cfg.data.train_files) == [str(data / f"rl_train-{i:05d}.parquet") for i in range(2)]
-    assert list(cfg.data.val_files) == [str(data / "rl_val.parquet")]
+    assert list(cfg.data.train_files) == train and list(cfg.data.val_files) == val
     assert cfg.actor_rollout_ref.actor.optim.lr == pytest.approx(paper["lr"])
     assert cfg.trainer.total_training_steps == paper["steps"]
     assert cfg.reward.reward_kwargs.codebook_vocab_size == 2048 and cfg.reward.reward_kwargs.codebook_path is None
@@ -242,18 +253,18 @@ def test_rl_script_overrides_compose(benchmark: str, algo: str, tmp_path: Path) 
 def test_rl_script_without_data_names_the_missing_manifest(tmp_path: Path) -> None:
     with pytest.raises(subprocess.CalledProcessError) as failure:
         record_launch(RECIPES / "navsim" / "run_nord_navsim.sh", tmp_path, {})
-    assert b"rl_train.shards.json" in failure.value.stderr
+    assert b"navtrain/rl.shards.json" in failure.value.stderr
 
 
 def test_rl_script_rejects_unknown_algo(tmp_path: Path) -> None:
-    fake_data(tmp_path, "navsim", ("rl_train", "rl_val"))
+    fake_data(tmp_path, "navsim", "rl")
     with pytest.raises(subprocess.CalledProcessError):
         record_launch(RECIPES / "navsim" / "run_nord_navsim.sh", tmp_path, {"ALGO": "ppo"})
 
 
 @pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
 def test_sft_script_overrides_compose(benchmark: str, tmp_path: Path) -> None:
-    data = fake_data(tmp_path, benchmark, ("sft_train", "sft_val"))
+    train, val = fake_data(tmp_path, benchmark, "sft")
     argv = record_launch(RECIPES / benchmark / "sft.sh", tmp_path, {"NGPUS_PER_NODE": "2"})
     assert "--nproc-per-node=2" in argv
     assert argv[argv.index("-m") + 1] == "verl.trainer.sft_trainer"
@@ -263,7 +274,7 @@ def test_sft_script_overrides_compose(benchmark: str, tmp_path: Path) -> None:
     assert config_path == RECIPES / benchmark
     assert cfg.trainer.n_gpus_per_node == 2
     assert cfg.model.path == f"{tmp_path}/models/nord_qwen2_5_vl_3b_traj2048"
-    assert list(cfg.data.train_files) == [str(data / f"sft_train-{i:05d}.parquet") for i in range(2)]
+    assert list(cfg.data.train_files) == train and list(cfg.data.val_files) == val
 
 
 def test_main_ppo_entry_point_resolves_recipe() -> None:

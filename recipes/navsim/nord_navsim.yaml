@@ -18,11 +18,11 @@ defaults:
 
 # Dataset, prompt and batch settings.
 data:
-  # RL training parquet written by `nord-verl convert-navsim` (filtered, straight/left/right balanced).
-  train_files: ~/data/nord/navsim/rl_train.parquet
+  # RL training parquet shards (convert-navsim --name navtrain --paper-sets: filtered, turn-balanced); the script lists them.
+  train_files: [~/data/nord/navsim/navtrain/rl-00000.parquet]
 
-  # RL validation parquet (validation runs at temperature 0.01, see rollout.val_kwargs).
-  val_files: ~/data/nord/navsim/rl_val.parquet
+  # Validation parquet shards (convert-navsim --name navtest); validation samples at temperature 0.01.
+  val_files: [~/data/nord/navsim/navtest/rl-00000.parquet]
 
   # Column with the chat messages; "<image>" placeholders mark the three camera images.
   prompt_key: prompt

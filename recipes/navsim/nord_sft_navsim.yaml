@@ -16,11 +16,11 @@ defaults:
 
 # Dataset, prompt and batch settings.
 data:
-  # SFT training parquet written by `nord-verl convert-navsim` (80 % of navtrain).
-  train_files: ~/data/nord/navsim/sft_train.parquet
+  # SFT training parquet shards (convert-navsim --name navtrain --paper-sets: 80 % of navtrain).
+  train_files: [~/data/nord/navsim/navtrain/sft_train-00000.parquet]
 
-  # SFT validation parquet (the other 20 %); its loss selects the checkpoint.
-  val_files: ~/data/nord/navsim/sft_val.parquet
+  # SFT validation parquet shards (the other 20 %); its loss selects the checkpoint.
+  val_files: [~/data/nord/navsim/navtrain/sft_val-00000.parquet]
 
   # Column with the chat turns (user prompt with "<image>" placeholders, assistant TRAJ answer).
   messages_key: messages

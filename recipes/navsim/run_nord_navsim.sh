@@ -16,8 +16,9 @@ source "$RECIPE_DIR/../common.sh"
 ALGO=${ALGO:-dr_grpo}                                   # dr_grpo | grpo
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_navsim_sft}  # merged SFT checkpoint (HF format)
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/navsim}            # output of `nord-verl convert-navsim`
-TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" rl_train)}  # Hydra list, e.g. "['/d/a.parquet']"
-VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" rl_val)}
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR/navtrain" rl)}  # convert-navsim --name navtrain --paper-sets: the RL set
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR/navtest" rl)}  # convert-navsim --name navtest
+VAL_MAX_SAMPLES=${VAL_MAX_SAMPLES:-2048}                  # validation prompts per test_freq (-1: all of navtest)
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/navsim_${ALGO}}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}
@@ -44,6 +45,7 @@ esac
 DATA=(
   data.train_files="$TRAIN_FILES"
   data.val_files="$VAL_FILES"
+  data.val_max_samples="$VAL_MAX_SAMPLES"
   data.train_batch_size="$TRAIN_BATCH_SIZE"
   data.max_prompt_length="$MAX_PROMPT_LENGTH"
   data.max_response_length="$MAX_RESPONSE_LENGTH"

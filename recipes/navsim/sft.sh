@@ -14,8 +14,8 @@ source "$RECIPE_DIR/../common.sh"
 ############################ user-adjustable ############################
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_qwen2_5_vl_3b_traj2048}  # from `nord-verl prepare-checkpoint`
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/navsim}                        # from `nord-verl convert-navsim`
-TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" sft_train)}  # Hydra list, e.g. "['/d/a.parquet']"
-VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" sft_val)}
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR/navtrain" sft_train)}  # convert-navsim --name navtrain --paper-sets: 80 %
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR/navtrain" sft_val)}  # the other 20 %
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/navsim_sft}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}

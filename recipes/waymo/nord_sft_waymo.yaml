@@ -16,11 +16,11 @@ defaults:
 
 # Dataset, prompt and batch settings.
 data:
-  # SFT training parquet written by `nord-verl convert-waymo` (85 % of a 20 % frame sample of train).
-  train_files: ~/data/nord/waymo/sft_train.parquet
+  # SFT training parquet shards: 85 % of a 20 % frame sample of training (convert-waymo, split_waymo_sft).
+  train_files: [~/data/nord/waymo/training/sft_train-00000.parquet]
 
-  # SFT validation parquet (the other 15 %); its loss selects the checkpoint.
-  val_files: ~/data/nord/waymo/sft_val.parquet
+  # SFT validation parquet shards (the other 15 %); its loss selects the checkpoint.
+  val_files: [~/data/nord/waymo/training/sft_val-00000.parquet]
 
   # Column with the chat turns (user prompt with "<image>" placeholders, assistant TRAJ answer).
   messages_key: messages

@@ -18,11 +18,11 @@ defaults:
 
 # Dataset, prompt and batch settings.
 data:
-  # RL training parquet written by `nord-verl convert-waymo` (85 % of the rater-labelled val frames).
-  train_files: ~/data/nord/waymo/rl_train.parquet
+  # RL training parquet shards: 85 % of the rater-labelled val frames (convert-waymo, split_waymo_rl).
+  train_files: [~/data/nord/waymo/val/rl_train-00000.parquet]
 
-  # RL validation parquet (validation runs at temperature 0.01, see rollout.val_kwargs).
-  val_files: ~/data/nord/waymo/rl_val.parquet
+  # Validation parquet shards: the other 15 %; validation samples at temperature 0.01.
+  val_files: [~/data/nord/waymo/val/rl_val-00000.parquet]
 
   # Column with the chat messages; "<image>" placeholders mark the three camera images.
   prompt_key: prompt

@@ -16,8 +16,8 @@ source "$RECIPE_DIR/../common.sh"
 ALGO=${ALGO:-dr_grpo}                                   # dr_grpo | grpo
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_waymo_sft}  # merged SFT checkpoint (HF format)
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/waymo}            # output of `nord-verl convert-waymo`
-TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" rl_train)}  # Hydra list, e.g. "['/d/a.parquet']"
-VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" rl_val)}
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR/val" rl_train)}  # 85 % of the rated val frames (split_waymo_rl)
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR/val" rl_val)}  # the other 15 %
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/waymo_${ALGO}}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}

@@ -14,8 +14,8 @@ source "$RECIPE_DIR/../common.sh"
 ############################ user-adjustable ############################
 MODEL_PATH=${MODEL_PATH:-$HOME/models/nord_qwen2_5_vl_3b_traj2048}  # from `nord-verl prepare-checkpoint`
 DATA_DIR=${DATA_DIR:-$HOME/data/nord/waymo}                        # from `nord-verl convert-waymo`
-TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR" sft_train)}  # Hydra list, e.g. "['/d/a.parquet']"
-VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR" sft_val)}
+TRAIN_FILES=${TRAIN_FILES:-$(parquet_files "$DATA_DIR/training" sft_train)}  # 85 % of a 20 % frame sample (split_waymo_sft)
+VAL_FILES=${VAL_FILES:-$(parquet_files "$DATA_DIR/training" sft_val)}  # the other 15 %
 CKPT_DIR=${CKPT_DIR:-$HOME/checkpoints/nord/waymo_sft}
 NNODES=${NNODES:-1}
 NGPUS_PER_NODE=${NGPUS_PER_NODE:-8}
