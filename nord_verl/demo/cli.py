@@ -34,6 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--vocab", type=int, default=defaults.codebook_vocab, help="TRAJ tokens in the codebook built from the training experts (default: %(default)s)")
     parser.add_argument("--hidden-size", type=int, default=defaults.model.hidden_size, help="hidden size of the tiny Qwen2.5-VL language model (default: %(default)s)")
     parser.add_argument("--layers", type=int, default=defaults.model.num_layers, help="decoder layers of the tiny model (default: %(default)s)")
+    parser.add_argument("--threads", type=int, default=defaults.threads, help="torch intra-op threads; 1 is fastest on a busy 2-core machine (default: %(default)s)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -63,6 +64,7 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
             clip_ratio_high=args.clip_high,
         ),
         algorithms=tuple(args.algorithms),
+        threads=args.threads,
         progress=not args.no_progress,
     )
 

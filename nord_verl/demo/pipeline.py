@@ -45,6 +45,9 @@ class DemoConfig:
     sft: SFTConfig = SFTConfig()
     rl: RLConfig = RLConfig()
     algorithms: tuple[str, ...] = ("grpo", "dr_grpo")
+    # torch intra-op threads. The model is tiny, so one thread loses little; on a busy
+    # machine two spinning OpenMP threads were measured up to 30x slower than one.
+    threads: int = 1
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -84,7 +87,10 @@ def build_codebook(items: list[DemoItem], vocab_size: int, path: Path, seed: int
     from nord_verl.trajectory import KDiscCodebook
 
     trajectories = np.stack([np.concatenate([np.zeros((1, 3)), item.expert_10hz]) for item in items if item.split != "eval"])  # [N, 41, 3]
-    codebook = KDiscCodebook.build(trajectories, vocab_size=vocab_size, seed=seed, description="nord-verl demo synthetic experts", progress=progress)
+    # a disc radius below the default keeps the codebook made of discs on this small set
+    codebook = KDiscCodebook.build(
+        trajectories, vocab_size=vocab_size, epsilon=0.05, seed=seed, description="nord-verl demo synthetic experts", progress=progress
+    )
     codebook.save(path)
     return codebook
 
@@ -116,16 +122,27 @@ def prepare_policy(root: Path, config: DemoConfig, codebook_path: Path) -> tuple
     return policy, processor
 
 
-def make_scorer(items: list[DemoItem], tokenizer, codebook):
-    """``score_group(item_index, responses) -> list[reward dict]`` on the real NoRD reward path."""
+def make_scorer(items: list[DemoItem], tokenizer, codebook, prompt_config):
+    """``score_group(item_index, responses) -> list[reward dict]`` on the real NoRD reward path.
+
+    Each item becomes the verl RL row the parquet writer would store (``rl_row``); the
+    reward gets that row's ``data_source``, ``reward_model.ground_truth`` and
+    ``extra_info``, and the responses decoded with ``skip_special_tokens=True``, as verl's
+    reward loop hands them to ``compute_score``.
+    """
+    from nord_verl.data.parquet import rl_row
+    from nord_verl.data.prompt import image_entry
     from nord_verl.rewards.nord_reward import nord_rewards
 
+    rows = [
+        rl_row(item.sample, [image_entry(image, prompt_config) for image in item.sample.images], prompt_config, i, item.split, codebook)
+        for i, item in enumerate(items)
+    ]
+
     def score_group(index: int, responses: list[list[int]]) -> list[dict]:
-        item = items[index]
+        row = rows[index]
         texts = tokenizer.batch_decode(responses, skip_special_tokens=True)
-        ground_truth = {"scene_token": item.sample.sample_id}
-        extra_info = {"scene_path": item.sample.scene.scene_path}
-        results = nord_rewards("navsim", texts, ground_truth, extra_info, codebook)
+        results = nord_rewards(row["data_source"], texts, row["reward_model"]["ground_truth"], row["extra_info"], codebook)
         return [{**r, "text": t} for r, t in zip(results, texts)]
 
     return score_group
@@ -143,6 +160,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     """Run every stage, write the report under ``config.out``; returns the summary."""
     from nord_verl.demo.report import write_report
 
+    torch.set_num_threads(config.threads)
     torch.manual_seed(config.seed)
     root = Path(config.out)
     root.mkdir(parents=True, exist_ok=True)
@@ -172,7 +190,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     splits = {s: [i for i, item in enumerate(items) if item.split == s] for s in ("sft", "rl", "eval")}
     eval_items = split_items(items, "eval")
     eval_prompts = [prompts[i] for i in splits["eval"]]
-    eval_scorer = make_scorer(eval_items, processor.tokenizer, codebook)
+    eval_scorer = make_scorer(eval_items, processor.tokenizer, codebook, prompt_config)
     evals: dict[str, EvalResult] = {
         "constant velocity": evaluate_planner(eval_items, constant_velocity),
         "expert": evaluate_planner(eval_items, lambda item: item.sample.future_poses),
@@ -190,7 +208,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
 
     rl_items = split_items(items, "rl")
     rl_prompts = [prompts[i] for i in splits["rl"]]
-    rl_scorer = make_scorer(rl_items, processor.tokenizer, codebook)
+    rl_scorer = make_scorer(rl_items, processor.tokenizer, codebook, prompt_config)
     rl_logs: dict[str, list[RLStepLog]] = {}
     policy_change: dict[str, float] = {}
     for name in config.algorithms:
