@@ -384,3 +384,10 @@ def test_test_split_without_labels_gives_eval_rows(tmp_path):
 
     rows = pq.read_table(tmp_path / "out" / "test" / "eval-00000.parquet").to_pylist()
     assert all(r["reward_model"]["ground_truth"] is None and r["extra_info"]["gt_tokens"] is None for r in rows)
+
+
+def test_paper_sets_split_85_15(tmp_path):
+    _write_shards(tmp_path / "in")
+    assert waymo_cli.main(_args(tfrecords=[str(tmp_path / "in")], out=tmp_path / "out", paper_sets=True)) == 0
+    rows = json.loads((tmp_path / "out" / "val" / "report.json").read_text())["parquet"]
+    assert rows == {"sft_train": 7, "sft_val": 1, "rl_train": 1}  # 8 frames with a future, 1 rated frame

@@ -69,6 +69,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "in report.json (default: stop with an error naming file and offset)",
     )
     parser.add_argument("--no-verify", action="store_true", help="do not check the CRC-32C of records (faster, unsafe)")
+    parser.add_argument(
+        "--paper-sets", action="store_true",
+        help="write the NoRD paper's splits: frames with a future -> sft_train / sft_val (85/15; sample the paper's 20%% "
+        "with --keep-fraction 0.2), rated frames -> rl_train / rl_val (85/15); default: sft and rl with all frames",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the --paper-sets splits (default 0)")
     parser.add_argument("--no-parquet", action="store_true", help="only extract images and samples.jsonl")
     parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
     parser.add_argument(
@@ -255,10 +261,27 @@ def write_parquet(split: str, split_dir: Path, sample_lines: list[str], args: ar
     written = {}
     with_future = [s for s in samples if s.future_poses is not None]
     with_raters = [s for s in samples if s.scene is not None]
-    if with_future:
-        written["sft"] = write_sft_parquet(with_future, split_dir, name="sft", prompt=prompt, writer=writer).rows
-    if with_raters:
-        written["rl"] = write_rl_parquet(with_raters, split_dir, name="rl", split=split, prompt=prompt, writer=writer).rows
+    if args.paper_sets:
+        from nord_verl.data.filters import split_waymo_rl, split_waymo_sft
+
+        sets = {}
+        if with_future:
+            sft = split_waymo_sft(with_future, sample_fraction=1.0, min_past_poses=args.min_past_poses, seed=args.seed)
+            sets.update(sft_train=("sft", sft.train), sft_val=("sft", sft.val))
+            print(sft.report)
+        if with_raters:
+            rl = split_waymo_rl(with_raters, seed=args.seed)
+            sets.update(rl_train=("rl", rl.train), rl_val=("rl", rl.val))
+            print(rl.report)
+    else:
+        sets = {"sft": ("sft", with_future), "rl": ("rl", with_raters)}
+    for name, (kind, chosen) in sets.items():
+        if not chosen:
+            continue
+        if kind == "sft":
+            written[name] = write_sft_parquet(chosen, split_dir, name=name, prompt=prompt, writer=writer).rows
+        else:
+            written[name] = write_rl_parquet(chosen, split_dir, name=name, split=split, prompt=prompt, writer=writer).rows
     if not with_future and not with_raters:
         written["eval"] = write_rl_parquet(
             samples, split_dir, name="eval", split=split, prompt=prompt, writer=writer, require_scene=False
