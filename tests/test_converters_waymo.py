@@ -376,6 +376,12 @@ def test_test_split_without_labels_gives_eval_rows(tmp_path):
     frames = [synthetic_e2ed_frame(f"{i:032x}", 149, MOTIONS[i % 4], with_future=False, seed=i) for i in range(3)]
     frames.append(dataclasses.replace(frames[0], context_name="no-index-here"))
     write_records(folder / "test_202504211836-202504220845.tfrecord-00000-of-00266", [encode_e2ed_frame(f) for f in frames])
+    listed = tmp_path / "frames.json"
+    listed.write_text(json.dumps({f"{1:032x}": 149, f"{2:032x}": [149, 150]}))
+    args = _args(tfrecords=[str(folder)], out=tmp_path / "listed", frames=listed, no_parquet=True)
+    assert waymo_cli.main(args) == 0
+    report = json.loads((tmp_path / "listed" / "test" / "report.json").read_text())
+    assert report["samples"] == 2 and report["skipped"]["not_listed"] == 2
     assert waymo_cli.main(_args(tfrecords=[str(folder)], out=tmp_path / "out")) == 0
     report = json.loads((tmp_path / "out" / "test" / "report.json").read_text())
     assert report["samples"] == 3 and report["skipped"]["bad_frame_name"] == 1

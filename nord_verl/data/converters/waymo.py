@@ -250,6 +250,7 @@ class ChunkTask:
     skip_corrupt: bool = False
     verify: bool = True
     scenario_clusters: dict[str, str] | None = None
+    only_frames: frozenset[str] | None = None  # frame names to keep (e.g. the test submission frames); None = all
 
 
 @dataclass
@@ -286,8 +287,11 @@ def convert_chunk(task: ChunkTask) -> ChunkResult:
             result.counts["undecodable_record"] += 1
             result.problems.append(f"{where}: {e}")
             continue
+        if task.only_frames is not None and frame.context_name not in task.only_frames:
+            result.counts["not_listed"] += 1
+            continue
         has_raters = any(p.preference_score is not None and p.preference_score >= 0 for p in frame.preference_trajectories)
-        if not has_raters and not keep_frame(frame.context_name, task.keep_fraction):
+        if not has_raters and task.only_frames is None and not keep_frame(frame.context_name, task.keep_fraction):
             result.counts["not_sampled"] += 1
             continue
         try:

@@ -64,6 +64,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="val_sequence_name_to_scenario_cluster.json: {sequence_id: {'scenario_cluster': name}} or {sequence_id: name}",
     )
     parser.add_argument(
+        "--frames", type=Path, default=None,
+        help="convert only the frames listed in this file (e.g. test_sequence_frames_for_submission.json): a text file "
+        "with one '<sequence_id>-<frame_index>' per line, a JSON list of such names, or a JSON object "
+        "{sequence_id: frame_index or [frame_index, ...]}; --keep-fraction is then ignored",
+    )
+    parser.add_argument(
         "--skip-corrupt", action="store_true",
         help="skip records with a CRC mismatch or undecodable payload, and a truncated file tail, counting them "
         "in report.json (default: stop with an error naming file and offset)",
@@ -131,6 +137,33 @@ def load_clusters(path: Path | None) -> dict[str, str] | None:
     return clusters
 
 
+def load_frame_list(path: Path | None) -> frozenset[str] | None:
+    """Frame names from a text or JSON file (see ``--frames``)."""
+    if path is None:
+        return None
+    text = path.read_text()
+    try:
+        raw = json.loads(text)
+    except json.JSONDecodeError:
+        names = [line.strip() for line in text.splitlines() if line.strip()]
+    else:
+        if isinstance(raw, list) and all(isinstance(n, str) for n in raw):
+            names = raw
+        elif isinstance(raw, dict):
+            names = []
+            for sequence_id, indices in raw.items():
+                for index in indices if isinstance(indices, list) else [indices]:
+                    if isinstance(index, str) and not index.isdigit():
+                        raise ValueError(f"{path}: entry {sequence_id!r}: frame index {index!r} is not a number")
+                    names.append(f"{sequence_id}-{int(index):03d}")
+        else:
+            raise ValueError(f"{path}: expected a list of frame names or an object {{sequence_id: frame_index(es)}}")
+    bad = [n for n in names if not re.fullmatch(r".+-\d+", n)]
+    if bad:
+        raise ValueError(f"{path}: {bad[0]!r} is not a '<sequence_id>-<frame_index>' frame name")
+    return frozenset(names)
+
+
 def _check_settings(split_dir: Path, settings: dict) -> None:
     path = split_dir / SETTINGS_FILE
     if path.is_file():
@@ -169,6 +202,7 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
     check_args(args)
     files = expand_inputs(args.tfrecords)
     clusters = load_clusters(args.scenario_clusters)
+    only_frames = load_frame_list(args.frames)
     progress = not args.no_progress
     by_split: dict[str, list[Path]] = {}
     for path in files:
@@ -186,6 +220,7 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
             "min_past_poses": args.min_past_poses,
             "chunk_size": args.chunk_size,
             "scenario_clusters": str(args.scenario_clusters) if args.scenario_clusters else None,
+            "frames": str(args.frames) if args.frames else None,
         }
         _check_settings(split_dir, settings)
         stats = TFRecordStats()
@@ -205,6 +240,7 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
                         skip_corrupt=args.skip_corrupt,
                         verify=not args.no_verify,
                         scenario_clusters=clusters,
+                        only_frames=only_frames,
                     )
                 )
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
