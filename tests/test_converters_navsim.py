@@ -162,7 +162,7 @@ def test_convert_navsim_end_to_end(tmp_path):
 @pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
 def test_copy_images_makes_a_self_contained_folder(tmp_path):
     _make_dataset(tmp_path)
-    assert navsim_cli.main(_args(tmp_path, copy_images=True, no_parquet=True, name="copied")) == 0
+    assert navsim_cli.main(_args(tmp_path, copy_images=True, no_parquet=True, name="copied", workers=2)) == 0  # process pool
     out = tmp_path / "out" / "copied"
     for sample in map(json.loads, (out / "samples.jsonl").read_text().splitlines()):
         for image in sample["images"].values():

@@ -394,6 +394,11 @@ def test_test_split_without_labels_gives_eval_rows(tmp_path):
 
 def test_paper_sets_split_85_15(tmp_path):
     _write_shards(tmp_path / "in")
-    assert waymo_cli.main(_args(tfrecords=[str(tmp_path / "in")], out=tmp_path / "out", paper_sets=True)) == 0
+    clusters = tmp_path / "clusters.json"
+    clusters.write_text(json.dumps({f"{1:032x}": "Cut_ins"}))
+    args = _args(tfrecords=[str(tmp_path / "in")], out=tmp_path / "out", paper_sets=True, workers=2, chunk_size=2, scenario_clusters=clusters)
+    assert waymo_cli.main(args) == 0  # through a process pool
     rows = json.loads((tmp_path / "out" / "val" / "report.json").read_text())["parquet"]
     assert rows == {"sft_train": 7, "sft_val": 1, "rl_train": 1}  # 8 frames with a future, 1 rated frame
+    samples = [json.loads(line) for line in (tmp_path / "out" / "val" / "samples.jsonl").read_text().splitlines()]
+    assert {s["scenario_cluster"] for s in samples if s["meta"]["sequence_id"] == f"{1:032x}"} == {"Cut_ins"}

@@ -249,8 +249,23 @@ class ChunkTask:
     min_past_poses: int = 6
     skip_corrupt: bool = False
     verify: bool = True
-    scenario_clusters: dict[str, str] | None = None
+
+
+@dataclass(frozen=True)
+class FrameSelection:
+    """Per-run lookups shared by all chunks; sent to each worker once (pool initializer)."""
+
+    scenario_clusters: dict[str, str] | None = None  # sequence id -> scenario cluster
     only_frames: frozenset[str] | None = None  # frame names to keep (e.g. the test submission frames); None = all
+
+
+_SELECTION = FrameSelection()
+
+
+def set_frame_selection(selection: FrameSelection) -> None:
+    """Pool initializer: the lookups :func:`convert_chunk` uses in this process."""
+    global _SELECTION
+    _SELECTION = selection
 
 
 @dataclass
@@ -287,11 +302,11 @@ def convert_chunk(task: ChunkTask) -> ChunkResult:
             result.counts["undecodable_record"] += 1
             result.problems.append(f"{where}: {e}")
             continue
-        if task.only_frames is not None and frame.context_name not in task.only_frames:
+        if _SELECTION.only_frames is not None and frame.context_name not in _SELECTION.only_frames:
             result.counts["not_listed"] += 1
             continue
         has_raters = any(p.preference_score is not None and p.preference_score >= 0 for p in frame.preference_trajectories)
-        if not has_raters and task.only_frames is None and not keep_frame(frame.context_name, task.keep_fraction):
+        if not has_raters and _SELECTION.only_frames is None and not keep_frame(frame.context_name, task.keep_fraction):
             result.counts["not_sampled"] += 1
             continue
         try:
@@ -299,7 +314,7 @@ def convert_chunk(task: ChunkTask) -> ChunkResult:
                 frame,
                 split_dir,
                 min_past_poses=task.min_past_poses,
-                scenario_clusters=task.scenario_clusters,
+                scenario_clusters=_SELECTION.scenario_clusters,
                 source=where,
             )
         except FrameSkipped as e:
@@ -328,6 +343,7 @@ def counts_path(part_path: str | Path) -> Path:
 __all__ = [
     "ChunkResult",
     "ChunkTask",
+    "FrameSelection",
     "FrameSkipped",
     "convert_chunk",
     "frame_to_sample",
@@ -337,4 +353,5 @@ __all__ = [
     "past_headings",
     "past_poses_2hz",
     "rater_reference",
+    "set_frame_selection",
 ]

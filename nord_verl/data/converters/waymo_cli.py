@@ -30,7 +30,7 @@ from pathlib import Path
 from tqdm.auto import tqdm
 
 from nord_verl.data.converters.tfrecord import TFRecordError, TFRecordStats, index_records
-from nord_verl.data.converters.waymo import ChunkTask, convert_chunk, counts_path
+from nord_verl.data.converters.waymo import ChunkTask, FrameSelection, convert_chunk, counts_path, set_frame_selection
 
 SPLIT_PREFIXES = {"training": "training", "train": "training", "val": "val", "validation": "val", "test": "test"}
 SHARD_PATTERN = re.compile(r"\.tfrecord(-\d{5}-of-\d{5})?$")
@@ -178,12 +178,13 @@ def _check_settings(split_dir: Path, settings: dict) -> None:
 
 
 @contextlib.contextmanager
-def _pool(workers: int, tasks: int):
+def _pool(workers: int, tasks: int, selection: FrameSelection):
     """A process pool, or None (work in this process) for one worker or one task."""
     if workers <= 1 or tasks <= 1:
+        set_frame_selection(selection)
         yield None
         return
-    with multiprocessing.get_context("fork").Pool(min(workers, tasks)) as pool:
+    with multiprocessing.get_context("fork").Pool(min(workers, tasks), set_frame_selection, (selection,)) as pool:
         yield pool
 
 
@@ -239,14 +240,12 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
                         min_past_poses=args.min_past_poses,
                         skip_corrupt=args.skip_corrupt,
                         verify=not args.no_verify,
-                        scenario_clusters=clusters,
-                        only_frames=only_frames,
                     )
                 )
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
         bar = tqdm(total=sum(len(t.locations) for t in todo), desc=f"convert {split}", unit="frame", disable=not progress)
         samples_now = 0
-        with _pool(args.workers, len(todo)) as pool:
+        with _pool(args.workers, len(todo), FrameSelection(clusters, only_frames)) as pool:
             for result in pool.imap_unordered(convert_chunk, todo) if pool else map(convert_chunk, todo):
                 samples_now += result.samples
                 bar.update(result.frames + result.counts["corrupt_record"])
