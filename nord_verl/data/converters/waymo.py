@@ -168,7 +168,7 @@ def frame_to_sample(
     """
     name = frame.context_name
     try:
-        frame.frame_index
+        frame_index = frame.frame_index
     except ValueError as e:
         raise FrameSkipped("bad_frame_name", f"{source}: {e}") from None
     try:
@@ -179,8 +179,9 @@ def frame_to_sample(
     if empty:
         raise FrameSkipped("missing_camera", f"{source}: frame {name}: empty JPEG for {empty}")
     past = frame.past_states
-    if len(past.vel_x) == 0 or len(past.vel_y) == 0:
-        raise FrameSkipped("no_ego_state", f"{source}: frame {name}: past_states has no velocity")
+    missing = [n for n in ("vel_x", "vel_y", "accel_x", "accel_y") if len(getattr(past, n)) == 0]
+    if missing:
+        raise FrameSkipped("no_ego_state", f"{source}: frame {name}: past_states has no {', '.join(missing)}")
     past_poses = past_poses_2hz(past)
     if len(past_poses) < min_past_poses:
         raise FrameSkipped("short_history", f"{source}: frame {name}: {len(past_poses)} past poses at 2 Hz, need {min_past_poses}")
@@ -190,9 +191,7 @@ def frame_to_sample(
             raise FrameSkipped("short_future", f"{source}: frame {name}: {len(frame.future_states)} future points, need {FUTURE_POINTS}")
         future = future_poses_2hz(frame.future_states)
     velocity = np.array([past.vel_x[-1], past.vel_y[-1]], dtype=np.float64)
-    acceleration = np.zeros(2)
-    if len(past.accel_x) and len(past.accel_y):
-        acceleration = np.array([past.accel_x[-1], past.accel_y[-1]], dtype=np.float64)
+    acceleration = np.array([past.accel_x[-1], past.accel_y[-1]], dtype=np.float64)
     init_speed = float(np.hypot(*velocity))
     try:
         command = command_from_waymo_intent(frame.intent)
@@ -219,7 +218,7 @@ def frame_to_sample(
         scenario_cluster=cluster,
         meta={
             "sequence_id": frame.sequence_id,
-            "frame_index": frame.frame_index,
+            "frame_index": frame_index,
             "intent": int(frame.intent),
             "source": source,
             "calibrations": _calibration_meta(frame),
