@@ -83,8 +83,8 @@ def quick_run(tmp_path_factory):
         out=str(tmp_path_factory.mktemp("demo")),
         world=WorldSizes(sft=16, rl=8, eval=8),
         codebook_vocab=64,
-        model=ModelConfig(hidden_size=32, num_layers=1),
-        sft=SFTConfig(steps=30, batch_size=8),
+        model=ModelConfig(hidden_size=64, num_layers=1),
+        sft=SFTConfig(steps=60, batch_size=8, lr=3e-3),
         rl=RLConfig(steps=2, prompts_per_step=2, group_size=8, mini_batches=2, lr=1e-3),
         progress=False,
     )
@@ -125,6 +125,8 @@ def test_quick_demo_rewards_in_range_and_sft_learns(quick_run):
 def test_quick_demo_rl_changes_the_policy(quick_run):
     _, summary = quick_run
     for name, change in summary.policy_change.items():
+        # the SFT model must already give groups with unequal rewards, else RL has no signal
+        assert max(s for log in summary.rl_logs[name] for s in log.group_stds) > 0.0, name
         assert change > 0.0, name
 
 
