@@ -21,11 +21,13 @@ Errors always name the file and the byte offset of the record header.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import BinaryIO
 
 from nord_verl.data.converters.crc32c import masked_crc32c
 
@@ -183,9 +185,9 @@ def index_records(
     return [loc for loc, _ in _scan(path, read_payload=False, verify=verify, skip_corrupt=skip_corrupt, stats=stats)]
 
 
-def read_record(location: RecordLocation, *, verify: bool = True) -> bytes:
-    """Read one payload found earlier by :func:`index_records`."""
-    with open(location.path, "rb") as f:
+def read_record(location: RecordLocation, *, verify: bool = True, file: BinaryIO | None = None) -> bytes:
+    """Read one payload found earlier by :func:`index_records` (from ``file`` if given, an open handle of its path)."""
+    with contextlib.nullcontext(file) if file is not None else open(location.path, "rb") as f:
         f.seek(location.payload_offset)
         payload = f.read(location.length)
         footer = f.read(FOOTER_BYTES)

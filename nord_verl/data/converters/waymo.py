@@ -23,7 +23,7 @@ import os
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import numpy as np
 
@@ -277,53 +277,57 @@ class ChunkResult:
     problems: list[str] = field(default_factory=list)
 
 
+def _convert_record(
+    task: ChunkTask, location: RecordLocation, handle: BinaryIO, split_dir: Path, result: ChunkResult, lines: list[str]
+) -> None:
+    """Decode and convert one record, counting it in ``result``; the sample's JSON goes to ``lines``."""
+    where = f"{task.path}@{location.offset}"
+    try:
+        payload = read_record(location, verify=task.verify, file=handle)
+    except CorruptRecordError as e:
+        if not task.skip_corrupt:
+            raise
+        result.counts["corrupt_record"] += 1
+        result.problems.append(str(e))
+        return
+    result.frames += 1
+    try:
+        frame = decode_e2ed_frame(payload)
+    except ValueError as e:
+        if not task.skip_corrupt:
+            raise ValueError(f"{where}: not an E2EDFrame: {e}") from None
+        result.counts["undecodable_record"] += 1
+        result.problems.append(f"{where}: {e}")
+        return
+    if _SELECTION.only_frames is not None and frame.context_name not in _SELECTION.only_frames:
+        result.counts["not_listed"] += 1
+        return
+    has_raters = any(p.preference_score is not None and p.preference_score >= 0 for p in frame.preference_trajectories)
+    if not has_raters and _SELECTION.only_frames is None and not keep_frame(frame.context_name, task.keep_fraction):
+        result.counts["not_sampled"] += 1
+        return
+    try:
+        sample = frame_to_sample(
+            frame, split_dir, min_past_poses=task.min_past_poses, scenario_clusters=_SELECTION.scenario_clusters, source=where
+        )
+    except FrameSkipped as e:
+        result.counts[e.reason] += 1
+        if len(result.problems) < 20:
+            result.problems.append(str(e))
+        return
+    lines.append(json.dumps(sample.to_dict()))
+    result.samples += 1
+    result.with_raters += sample.scene is not None
+
+
 def convert_chunk(task: ChunkTask) -> ChunkResult:
     """Decode, convert and write the records of ``task``; the part file appears only when all are done."""
     result = ChunkResult(task.part_path)
     split_dir = Path(task.split_dir)
     lines = []
-    for offset, length in task.locations:
-        where = f"{task.path}@{offset}"
-        try:
-            payload = read_record(RecordLocation(task.path, offset, length), verify=task.verify)
-        except CorruptRecordError as e:
-            if not task.skip_corrupt:
-                raise
-            result.counts["corrupt_record"] += 1
-            result.problems.append(str(e))
-            continue
-        result.frames += 1
-        try:
-            frame = decode_e2ed_frame(payload)
-        except ValueError as e:
-            if not task.skip_corrupt:
-                raise ValueError(f"{where}: not an E2EDFrame: {e}") from None
-            result.counts["undecodable_record"] += 1
-            result.problems.append(f"{where}: {e}")
-            continue
-        if _SELECTION.only_frames is not None and frame.context_name not in _SELECTION.only_frames:
-            result.counts["not_listed"] += 1
-            continue
-        has_raters = any(p.preference_score is not None and p.preference_score >= 0 for p in frame.preference_trajectories)
-        if not has_raters and _SELECTION.only_frames is None and not keep_frame(frame.context_name, task.keep_fraction):
-            result.counts["not_sampled"] += 1
-            continue
-        try:
-            sample = frame_to_sample(
-                frame,
-                split_dir,
-                min_past_poses=task.min_past_poses,
-                scenario_clusters=_SELECTION.scenario_clusters,
-                source=where,
-            )
-        except FrameSkipped as e:
-            result.counts[e.reason] += 1
-            if len(result.problems) < 20:
-                result.problems.append(str(e))
-            continue
-        lines.append(json.dumps(sample.to_dict()))
-        result.samples += 1
-        result.with_raters += sample.scene is not None
+    with open(task.path, "rb") as handle:
+        for offset, length in task.locations:
+            _convert_record(task, RecordLocation(task.path, offset, length), handle, split_dir, result, lines)
     part = Path(task.part_path)
     # The counts first: the part file's existence is what marks the chunk as done.
     done = {"frames": result.frames, "samples": result.samples, "with_raters": result.with_raters,
