@@ -61,12 +61,6 @@ class TFRecordStats:
     truncated: int = 0
     problems: list[str] = field(default_factory=list)
 
-    def add(self, other: TFRecordStats) -> None:
-        self.records += other.records
-        self.corrupt += other.corrupt
-        self.truncated += other.truncated
-        self.problems.extend(other.problems)
-
 
 @dataclass(frozen=True)
 class RecordLocation:
@@ -157,17 +151,6 @@ def iter_records(
     """
     for _, payload in _scan(path, read_payload=True, verify=verify, skip_corrupt=skip_corrupt, stats=stats):
         yield payload  # type: ignore[misc]
-
-
-def iter_records_with_location(
-    path: str | os.PathLike,
-    *,
-    verify: bool = True,
-    skip_corrupt: bool = False,
-    stats: TFRecordStats | None = None,
-) -> Iterator[tuple[RecordLocation, bytes]]:
-    """Like :func:`iter_records`, with each payload's :class:`RecordLocation`."""
-    yield from _scan(path, read_payload=True, verify=verify, skip_corrupt=skip_corrupt, stats=stats)  # type: ignore[misc]
 
 
 def index_records(
