@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 from omegaconf import OmegaConf
 from tensordict import TensorDict
@@ -204,7 +204,8 @@ def test_same_numbers_as_compute_score_on_the_decoded_text(manager, tokenizer, p
         (["TRAJ*10", "text:."], 0.0, 10),
         (["glued*10"], 0.0, 1),  # TRAJ_0242TRAJ_0150...: only the first is an occurrence
         (["TRAJ*10", "unknown"], 0.0, 10),  # an id outside the tokenizer
-        (["spelled:TRAJ_0001", "text: ", "TRAJ*10"], 0.0, 10),  # spelled with byte tokens: not a TRAJ token
+        (["spelled:TRAJ_0001", "text: ", "TRAJ*10"], 0.25, 11),  # spelled with byte tokens: the text holds it
+        (["spelled:TRAJ_0001", "text: ", "TRAJ*9"], 0.25, 10),
         (["text:٣ é ", "TRAJ*10"], 0.0, 10),
     ],
 )
@@ -246,8 +247,10 @@ def test_only_the_valid_part_of_a_padded_response_counts(manager, tokenizer, pro
     assert _run(manager, data)["reward_score"] == 1.0
 
 
-ALPHABET = {  # pieces of tokens; no "T", so TRAJ_dddd cannot be spelled with byte tokens
+ALPHABET = {  # pieces of tokens; "TRAJ_" + digits spells a token with ordinary (byte) tokens
     "space": " ",
+    "prefix": "TRAJ_",
+    "digits": "0042",
     "newline": "\n",
     "x": "x",
     "digit": "7",
@@ -258,6 +261,7 @@ ALPHABET = {  # pieces of tokens; no "T", so TRAJ_dddd cannot be spelled with by
 
 
 @settings(max_examples=150, deadline=None)
+@example(["prefix", "digits", "space", 5])
 @given(st.lists(st.one_of(st.sampled_from(sorted(ALPHABET)), st.sampled_from([0, 5, 2047]), st.just("eos")), max_size=24))
 def test_property_id_rules_equal_text_rules(tokenizer, manager, pieces):
     ids: list[int] = []
@@ -270,9 +274,7 @@ def test_property_id_rules_equal_text_rules(tokenizer, manager, pieces):
             ids += tokenizer.encode(ALPHABET[piece])
     text = tokenizer.decode(ids, skip_special_tokens=True)
     expected = parse_output(text, V)
-    token_ids, well_formed = manager.table.parse(np.array(ids, dtype=np.int64), manager._decode_text)
-    assert token_ids == expected.token_ids, text
-    assert well_formed == expected.well_formed, text
+    assert manager.table.parse(np.array(ids, dtype=np.int64), manager._decode_text) == expected, text
 
 
 def test_traj_tokens_added_as_special_still_count(tmp_path, waymo_gt, prompt_ids):

@@ -4,8 +4,8 @@ Select it with ``reward.reward_manager.name=nord_traj``. Unlike ``naive``, it ne
 trajectory tokens: each response id is mapped to its TRAJ index through a lookup table built
 once from the tokenizer's vocabulary, so ``TRAJ_xxxx`` tokens count whether or not they were
 added as special tokens and however a tokenizer version spaces added tokens when decoding.
-The format and length rules of DESIGN.md are applied to the text the ids spell; only the
-short runs of non-TRAJ ids between TRAJ tokens are decoded (see :meth:`TrajTokenTable.parse`).
+Only the runs of other ids between TRAJ tokens are decoded; the format and length rules of
+DESIGN.md are then applied to the text the ids spell (see :meth:`TrajTokenTable.parse`).
 
 Reward kwargs, read from ``reward.reward_kwargs`` and ``reward.custom_reward_function.reward_kwargs``
 (``+reward.reward_kwargs.codebook_path=...``): ``codebook_path`` (default: the shipped
@@ -17,14 +17,14 @@ directory or ``actor_rollout_ref.model.path``) whose recorded codebook hash (``c
 key ``nord_codebook_hash``) differs from the codebook's.
 
 verl imports this module in every process (through ``nord_verl.register``), so it imports only
-verl's reward-loop base and numpy at module level, and registering twice is a no-op.
+verl's reward-loop base, numpy and the token rules at module level, and registering twice is
+a no-op.
 """
 
 from __future__ import annotations
 
 import json
 import logging
-import re
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import lru_cache
@@ -35,6 +35,9 @@ import numpy as np
 from verl.experimental.reward_loop.reward_manager.base import RewardManagerBase
 from verl.experimental.reward_loop.reward_manager.registry import REWARD_MANAGER, register
 
+from nord_verl.rewards.output_format import ParsedOutput, parse_output
+from nord_verl.trajectory.tokens import MAX_VOCAB_SIZE, TOKEN_PREFIX, is_token_string, token_string
+
 logger = logging.getLogger(__name__)
 
 MANAGER_NAME = "nord_traj"
@@ -42,9 +45,6 @@ CHECKPOINT_HASH_KEY = "nord_codebook_hash"  # key in the checkpoint's config.jso
 _CODEBOOK_KWARGS = ("codebook_path", "codebook_vocab_size")
 # compute_score modules whose NoRD reward this manager reproduces from ids
 _OWN_REWARD_FUNCTIONS = ("nord_verl.rewards", "reward_fns/waymo_rfs.py", "reward_fns/navsim_pdm.py")
-# the boundary rule of a valid token occurrence (nord_verl.trajectory.tokens.TOKEN_PATTERN)
-_ENDS_IN_WORD_CHAR = re.compile(r"\w\Z")
-_STARTS_WITH_DIGIT = re.compile(r"\d")
 
 
 @dataclass(frozen=True)
@@ -57,8 +57,6 @@ class TrajTokenTable:
 
     @classmethod
     def from_tokenizer(cls, tokenizer: Any) -> TrajTokenTable:
-        from nord_verl.trajectory.tokens import MAX_VOCAB_SIZE, TOKEN_PREFIX, is_token_string
-
         name = getattr(tokenizer, "name_or_path", "") or type(tokenizer).__name__
         size = len(tokenizer)
         traj_index = np.full(size, -1, dtype=np.int64)
@@ -83,17 +81,15 @@ class TrajTokenTable:
         is_special[traj_index >= 0] = False  # TRAJ tokens added as special still count
         return cls(traj_index=traj_index, is_special=is_special, vocab_size=int(found.size))
 
-    def parse(self, response_ids: np.ndarray, decode: Callable[[list[int]], str]) -> tuple[tuple[int, ...], bool]:
-        """(TRAJ indices counted, well formed) of one response's valid ids ``[L]``.
+    def parse(self, response_ids: np.ndarray, decode: Callable[[list[int]], str]) -> ParsedOutput:
+        """The reward rules applied to the text that one response's valid ids ``[L]`` spell.
 
-        Applies the text rules to the text the ids spell, with each TRAJ id standing for its
-        ``TRAJ_dddd`` string and ``decode(list[int]) -> str`` used only for the runs of other
-        ids between them (special ids dropped, as ``skip_special_tokens=True`` does):
-        a TRAJ id counts unless the text before it ends in a word character or the text after
-        it starts with a digit; the output is well formed iff it has a TRAJ id, every run is
-        whitespace, and consecutive TRAJ ids are separated by some whitespace. ``TRAJ_dddd``
-        spelled with ordinary tokens is not a token here (and so malformed). Ids outside the
-        tokenizer (vLLM never samples them) make the output malformed. Never raises on ids.
+        Each TRAJ id stands for its ``TRAJ_dddd`` string and ``decode(list[int]) -> str`` is
+        used only for the runs of other ids between them (special ids dropped, as
+        ``skip_special_tokens=True`` does); the joined text goes through
+        :func:`~nord_verl.rewards.output_format.parse_output`, so a token spelled with ordinary
+        ids counts exactly as in ``compute_score``. Ids outside the tokenizer (vLLM never
+        samples them) make the output malformed. Never raises on ids.
         """
         ids = np.asarray(response_ids, dtype=np.int64).reshape(-1)
         known = (ids >= 0) & (ids < self.traj_index.size)
@@ -101,19 +97,15 @@ class TrajTokenTable:
         ids = ids[~self.is_special[ids]]
         traj = self.traj_index[ids]  # [L'] TRAJ index or -1
         positions = np.flatnonzero(traj >= 0)
-        if positions.size == 0:
-            return (), False
         bounds = np.concatenate([[-1], positions, [ids.size]])
-        runs = [decode(ids[a + 1 : b].tolist()) if b > a + 1 else "" for a, b in zip(bounds[:-1], bounds[1:])]
-        counted = tuple(
-            int(traj[p])
-            for i, p in enumerate(positions)
-            if not _ENDS_IN_WORD_CHAR.search(runs[i] if runs[i] or i == 0 else "0")
-            and not _STARTS_WITH_DIGIT.match(runs[i + 1])
-        )
-        separated = all(runs[1:-1])
-        well_formed = bool(known.all()) and separated and not any(run.split() for run in runs)
-        return counted, well_formed
+        pieces: list[str] = []
+        for a, b in zip(bounds[:-1], bounds[1:]):
+            if b > a + 1:
+                pieces.append(decode(ids[a + 1 : b].tolist()))
+            if b < ids.size:
+                pieces.append(token_string(int(traj[b])))
+        parsed = parse_output("".join(pieces), self.vocab_size)
+        return parsed if known.all() else ParsedOutput(token_ids=parsed.token_ids, well_formed=False)
 
 
 def _reward_kwargs(config: Any) -> dict[str, Any]:
@@ -193,10 +185,8 @@ class NordTrajRewardManager(RewardManagerBase):
     def score_ids(self, data_source: str, response_ids: np.ndarray, ground_truth: Any, extra_info: Mapping | None) -> dict:
         """The reward dict of one response ``response_ids[L]`` (valid ids only)."""
         from nord_verl.rewards.nord_reward import score_outputs
-        from nord_verl.rewards.output_format import ParsedOutput
 
-        token_ids, well_formed = self.table.parse(response_ids, self._decode_text)
-        parsed = ParsedOutput(token_ids=token_ids, well_formed=well_formed)
+        parsed = self.table.parse(response_ids, self._decode_text)
         return score_outputs(data_source, [parsed], ground_truth, extra_info, self.codebook, **self.scorer_kwargs)[0]
 
     async def run_single(self, data) -> dict:
