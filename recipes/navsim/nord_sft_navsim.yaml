@@ -1,6 +1,6 @@
 # NoRD supervised fine-tuning on NAVSIM with verl's SFT trainer (paper Supp. "Supervised Finetuning").
 # Extends verl's sft_trainer_engine.yaml. Launch: recipes/navsim/sft.sh
-# (torchrun -m verl.trainer.sft_trainer --config-path recipes/navsim --config-name nord_sft_navsim).
+# (torchrun -m verl.trainer.sft_trainer --config-path $PWD/recipes/navsim --config-name nord_sft_navsim).
 
 hydra:
   # Find verl's own configs (sft_trainer_engine and its component folders) inside the installed package.

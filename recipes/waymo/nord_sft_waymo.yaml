@@ -1,6 +1,6 @@
 # NoRD supervised fine-tuning on WaymoE2E with verl's SFT trainer (paper Supp. "Supervised Finetuning").
 # Extends verl's sft_trainer_engine.yaml. Launch: recipes/waymo/sft.sh
-# (torchrun -m verl.trainer.sft_trainer --config-path recipes/waymo --config-name nord_sft_waymo).
+# (torchrun -m verl.trainer.sft_trainer --config-path $PWD/recipes/waymo --config-name nord_sft_waymo).
 
 hydra:
   # Find verl's own configs (sft_trainer_engine and its component folders) inside the installed package.

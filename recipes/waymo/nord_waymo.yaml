@@ -1,7 +1,7 @@
 # NoRD RL post-training on WaymoE2E (WOD-E2E) with verl (paper §4 "Implementation" and Supp. "RL Finetuning").
 # Extends verl's ppo_trainer.yaml; every key here overrides or adds to it.
 # Launch: recipes/waymo/run_nord_waymo.sh (or python3 -m verl.trainer.main_ppo
-#   --config-path recipes/waymo --config-name nord_waymo [overrides]).
+#   --config-path $PWD/recipes/waymo --config-name nord_waymo [overrides]; Hydra resolves a relative path against verl's package).
 # Switch Dr. GRPO -> GRPO (std-normalised advantages) with algorithm.adv_estimator=grpo.
 
 hydra:
