@@ -10,7 +10,7 @@ import numpy as np
 
 
 def wrap_angle(angle: np.ndarray) -> np.ndarray:
-    """Angle wrapped to [-pi, pi)."""
+    """Angle wrapped to [-pi, pi) [rad]; the same arithmetic as nuPlan's ``principal_value``."""
     return (np.asarray(angle) + np.pi) % (2.0 * np.pi) - np.pi
 
 

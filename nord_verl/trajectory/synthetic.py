@@ -32,6 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from nord_verl.trajectory.se2 import wrap_angle
+
 HZ = 10  # output rate [Hz]
 SUBSTEPS = 5  # integration steps per output step
 MAX_SPEED = 35.0  # [m/s]
@@ -208,8 +210,7 @@ def _integrate(speed: np.ndarray, curvature: np.ndarray, dt: float, lateral_acce
     mid_speed = 0.5 * (speed[:, 1:] + speed[:, :-1])
     x = np.concatenate([np.zeros((len(speed), 1)), np.cumsum(mid_speed * np.cos(mid_heading) * dt, axis=1)], axis=1)
     y = np.concatenate([np.zeros((len(speed), 1)), np.cumsum(mid_speed * np.sin(mid_heading) * dt, axis=1)], axis=1)
-    wrapped = (heading + np.pi) % (2.0 * np.pi) - np.pi
-    return np.stack([x, y, wrapped], axis=-1)
+    return np.stack([x, y, wrap_angle(heading)], axis=-1)
 
 
 def sample_trajectories(

@@ -8,12 +8,12 @@ from __future__ import annotations
 import numpy as np
 import numpy.typing as npt
 
+from nord_verl.trajectory.se2 import wrap_angle
+
+principal_value = wrap_angle
+"""Wrap to [-pi, pi) as ((angle + pi) mod 2 pi) - pi (nuPlan `principal_value`). [rad]"""
+
 
 def normalize_angle(angle: npt.ArrayLike) -> np.ndarray:
     """Wrap to [-pi, pi] via atan2(sin, cos) (NAVSIM `pdm_geometry_utils.normalize_angle`). [rad]"""
     return np.arctan2(np.sin(angle), np.cos(angle))
-
-
-def principal_value(angle: npt.ArrayLike) -> np.ndarray:
-    """Wrap to [-pi, pi) as ((angle + pi) mod 2 pi) - pi (nuPlan `principal_value`). [rad]"""
-    return (np.asarray(angle) - (-np.pi)) % (2 * np.pi) + (-np.pi)
