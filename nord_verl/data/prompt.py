@@ -29,11 +29,11 @@ from typing import Any
 import numpy as np
 
 from nord_verl.data.sample import CAMERAS, DrivingSample, SampleError
+from nord_verl.trajectory.codebook import SEGMENT_SECONDS as TOKEN_DURATION_S  # [s] one token = one 0.5 s segment
 from nord_verl.trajectory.se2 import relative
 from nord_verl.trajectory.tokens import format_tokens
 
 IMAGE_PLACEHOLDER = "<image>"
-TOKEN_DURATION_S = 0.5  # [s] one trajectory token = one 0.5 s segment (DESIGN.md)
 
 
 @dataclass(frozen=True)

@@ -27,12 +27,13 @@ from typing import Any
 
 import numpy as np
 
+from nord_verl.rewards.nord_reward import BENCHMARKS
 from nord_verl.rewards.pdm import PDMResult, pdm_score_batch
 from nord_verl.scenes import Scene
+from nord_verl.trajectory.segments import SEGMENT_STEPS as POSES_PER_SEGMENT  # 10 Hz poses per 0.5 s token
 
-POSES_PER_SEGMENT = 5  # 10 Hz poses per 0.5 s trajectory token
-NUM_SEGMENTS = 8  # NAVSIM: 8 tokens = 4 s
-METRIC_KEYS = ("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
+NUM_SEGMENTS = BENCHMARKS["navsim"].num_tokens  # 8 tokens = 4 s
+METRIC_KEYS = BENCHMARKS["navsim"].metric_keys
 SCENE_CACHE_SIZE = 512  # scene JSON files kept per process, with their scorer geometry
 
 

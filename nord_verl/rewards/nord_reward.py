@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from nord_verl.data.prompt import HORIZONS
 from nord_verl.rewards.output_format import FORMAT_REWARD, LENGTH_REWARD, ParsedOutput, parse_output
 
 REWARD_NORMALIZER = 1.5  # r = (r_f + r_l + r_d) / 1.5 maps the best output to 1
@@ -68,7 +69,7 @@ class DrivingBenchmark:
 BENCHMARKS: dict[str, DrivingBenchmark] = {
     "waymo_e2e": DrivingBenchmark(
         data_source="waymo_e2e",
-        num_tokens=10,
+        num_tokens=HORIZONS["waymo_e2e"].future_tokens,  # the answer length the prompt asks for
         driving_key="rfs_normalized",
         metric_keys=("rfs", "rfs_normalized", "ade_3s", "ade_5s"),
         scorer="nord_verl.rewards.waymo:waymo_driving_scores",
@@ -76,7 +77,7 @@ BENCHMARKS: dict[str, DrivingBenchmark] = {
     ),
     "navsim": DrivingBenchmark(
         data_source="navsim",
-        num_tokens=8,
+        num_tokens=HORIZONS["navsim"].future_tokens,
         driving_key="pdm_score",
         metric_keys=("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort"),
         scorer="nord_verl.rewards.navsim:navsim_driving_scores",

@@ -19,6 +19,7 @@ from typing import Any
 
 import numpy as np
 
+from nord_verl.rewards.nord_reward import BENCHMARKS
 from nord_verl.rewards.rfs import (
     RFS_MAX,
     WOD_E2E,
@@ -29,9 +30,10 @@ from nord_verl.rewards.rfs import (
     rater_feedback_scores,
     resample_10hz_to_4hz,
 )
+from nord_verl.trajectory.segments import SEGMENT_STEPS
 
-WAYMO_METRIC_KEYS = ("rfs", "rfs_normalized", "ade_3s", "ade_5s")
-WAYMO_POSES_10HZ = 50  # 10 tokens x 0.5 s at 10 Hz
+WAYMO_METRIC_KEYS = BENCHMARKS["waymo_e2e"].metric_keys
+WAYMO_POSES_10HZ = SEGMENT_STEPS * BENCHMARKS["waymo_e2e"].num_tokens  # 10 tokens x 0.5 s at 10 Hz
 
 
 @dataclass(frozen=True)
