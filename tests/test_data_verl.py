@@ -311,3 +311,16 @@ def test_verl_length_filter_measures_our_rows(world):
     # the prompts are about 370 tokens with the byte-level test tokenizer and 6 image tokens
     assert len(rl_dataset(world, filter_overlong_prompts=True, max_prompt_length=1024)) == 3
     assert len(rl_dataset(world, filter_overlong_prompts=True, max_prompt_length=100)) == 0
+
+
+@pytest.mark.parametrize("shuffle", [False, True])
+def test_max_samples_keeps_the_rows_verl_keeps(world, shuffle):
+    from verl.utils.dataset.rl_dataset import RLHFDataset
+
+    processor = world["processor"]
+    files = [str(p) for p in world["paths"]["rl"]]
+    config = rl_data_config(cache_dir=world["root"] / "cache", shuffle=shuffle, seed=5, filter_overlong_prompts=False)
+    ours = NordDrivingDataset(files, processor.tokenizer, config, processor, max_samples=2)
+    verls = RLHFDataset(files, processor.tokenizer, config, processor, max_samples=2)
+    ids = [row["sample_id"] for row in ours.dataframe["extra_info"]]
+    assert len(ids) == 2 and ids == [row["sample_id"] for row in verls.dataframe["extra_info"]]

@@ -100,6 +100,16 @@ def _source_path(original: str, local: str) -> str:
     return os.path.abspath(original if os.path.isfile(original) else local)
 
 
+def _max_samples_indices(total: int, max_samples: int, shuffle: bool, seed: int | None) -> list[int] | None:
+    """The rows verl's ``max_samples`` keeps (``None``: all), drawn as verl's own dataset classes draw them."""
+    if not 0 < max_samples < total:
+        return None
+    if not shuffle:
+        return list(range(max_samples))
+    rng = np.random.default_rng(*((seed,) if seed is not None else ()))
+    return rng.choice(total, size=max_samples, replace=False).tolist()
+
+
 class _RowChecker:
     """Row checks and image resolution shared by the RL and SFT classes."""
 
@@ -218,14 +228,9 @@ class NordDrivingDataset(RLHFDataset):
             _check_columns(frame.column_names, RL_COLUMNS, original, self.image_key)
             frames.append(frame.add_column(SOURCE_COLUMN, [_source_path(original, local)] * len(frame)))
         self.dataframe = datasets.concatenate_datasets(frames)
-        total = len(self.dataframe)
-        if 0 < self.max_samples < total:
-            if self.shuffle:
-                rng = np.random.default_rng(*((self.seed,) if self.seed is not None else ()))
-                indices = rng.choice(total, size=self.max_samples, replace=False)
-            else:
-                indices = np.arange(self.max_samples)
-            self.dataframe = self.dataframe.select(indices.tolist())
+        indices = _max_samples_indices(len(self.dataframe), self.max_samples, self.shuffle, self.seed)
+        if indices is not None:
+            self.dataframe = self.dataframe.select(indices)
         self.dataframe = self.maybe_filter_out_long_prompts(self.dataframe)
 
     def _build_messages(self, example: dict, key: str):
@@ -313,14 +318,9 @@ class NordSFTDataset(MultiTurnSFTDataset):
             frame[SOURCE_COLUMN] = os.path.abspath(path)
             frames.append(frame)
         self.dataframe = pd.concat(frames)
-        total = len(self.dataframe)
-        if 0 < self.max_samples < total:
-            if self.shuffle:
-                rng = np.random.default_rng(*((self.seed,) if self.seed is not None else ()))
-                indices = rng.choice(total, size=self.max_samples, replace=False)
-            else:
-                indices = np.arange(self.max_samples)
-            self.dataframe = self.dataframe.iloc[indices.tolist()]
+        indices = _max_samples_indices(len(self.dataframe), self.max_samples, self.shuffle, self.seed)
+        if indices is not None:
+            self.dataframe = self.dataframe.iloc[indices]
         self.messages = self.dataframe[self.messages_key].apply(convert_nested_value_to_list_recursive).tolist()
         self.tools = (
             self.dataframe[self.tools_key].apply(convert_nested_value_to_list_recursive).tolist()
