@@ -315,3 +315,64 @@ def test_gpu_smoke_script_overrides_compose(tmp_path: Path) -> None:
     assert rl.actor_rollout_ref.rollout.n == 8 and rl.trainer.n_gpus_per_node == 1
     assert calls[4][2:4] == ["analyze-difficulty", f"{out}/rl_grpo/rollouts"]
     assert calls[5][2:4] == ["eval-navsim", f"{out}/rl_grpo/validation"]
+
+
+@pytest.fixture(scope="module")
+def navsim_world(tmp_path_factory):
+    """Two synthetic NAVSIM-style RL prompts as parquet, and a tiny prepared checkpoint."""
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet
+    from nord_verl.demo.world import WorldSizes, build_world, split_items
+    from nord_verl.model.checkpoint import prepare_checkpoint
+    from nord_verl.model.tiny import save_tiny_qwen2_5_vl
+
+    root = tmp_path_factory.mktemp("world")
+    items = split_items(build_world(root / "world", WorldSizes(sft=1, rl=2, eval=1), progress=False), "rl")
+    written = write_rl_parquet([i.sample for i in items], root / "data", "rl", writer=WriterConfig(progress=False))
+    prepare_checkpoint(save_tiny_qwen2_5_vl(root / "base"), root / "model", progress=False)
+    return items, written.hydra_list(), root / "model"
+
+
+def test_recipe_data_and_reward_sections_run_on_cpu(navsim_world) -> None:
+    """verl's own factories build nord_verl's dataset and reward manager from the recipe; the
+    expert answer of a synthetic scene earns the full reward, a short answer no driving score."""
+    import numpy as np
+    import torch
+    from transformers import AutoProcessor
+    from verl import DataProto
+    from verl.trainer.ppo.reward import load_reward_manager
+    from verl.trainer.ppo.utils import create_rl_dataset
+
+    from nord_verl.data.prompt import answer_text
+
+    items, train_files, model = navsim_world
+    cfg = compose_recipe("navsim", "nord_navsim",
+                         [f"data.train_files={train_files}", f"actor_rollout_ref.model.path={model}"])
+    processor = AutoProcessor.from_pretrained(model)
+    tokenizer = processor.tokenizer
+    dataset = create_rl_dataset(cfg.data.train_files, cfg.data, tokenizer, processor, is_train=True)
+    assert type(dataset).__name__ == "NordDrivingDataset" and len(dataset) == 2
+    row = dataset[0]
+    assert sum(1 for part in row["raw_prompt"][0]["content"] if part["type"] == "image") == 3
+
+    manager = load_reward_manager(cfg, tokenizer, reward_router_address=None, reward_model_tokenizer=None)
+    assert type(manager).__name__ == "NordTrajRewardManager"
+    sample = next(i.sample for i in items if i.sample.sample_id == row["extra_info"]["sample_id"])
+    expert = answer_text(sample)
+
+    def reward(text: str) -> dict:
+        ids = tokenizer.encode(text, add_special_tokens=False) + [tokenizer.eos_token_id]
+        length = cfg.data.max_response_length
+        responses = torch.full((1, length), tokenizer.pad_token_id)
+        responses[0, : len(ids)] = torch.tensor(ids)
+        mask = torch.zeros(1, 4 + length, dtype=torch.long)
+        mask[0, : 4 + len(ids)] = 1
+        batch = DataProto.from_dict(
+            tensors={"responses": responses, "attention_mask": mask, "prompts": torch.zeros(1, 4, dtype=torch.long)},
+            non_tensors={key: np.array([row[key]], dtype=object) for key in ("data_source", "reward_model", "extra_info")},
+        )
+        return manager.loop.run_until_complete(manager.run_single(batch))
+
+    full = reward(expert)
+    assert full["reward_score"] == pytest.approx(1.0) and full["reward_extra_info"]["pdm_score"] == pytest.approx(1.0)
+    short = reward(" ".join(expert.split()[:7]))
+    assert short["reward_extra_info"]["driving"] == 0.0 and short["reward_score"] == pytest.approx(0.25 / 1.5)
