@@ -118,6 +118,10 @@ def test_missing_field_in_record_names_the_sample():
 def test_command_conversions():
     assert command_from_navsim([0, 0, 1, 0]) == "right"
     assert command_from_navsim([1, 0, 0, 0]) == "left"
+    assert command_from_navsim(np.array([0.0, 0.0, 0.0, 1.0])) == "unknown"
+    for not_one_hot in ([0, 0, 0, 0], [1, 0, 1, 0], [0, 0.5, 0, 0], [0, np.nan, 1, 0]):  # argmax would guess "left"
+        with pytest.raises(ValueError, match=r"one-hot.*\[left, straight, right, unknown\]"):
+            command_from_navsim(not_one_hot)
     assert [command_from_waymo_intent(i) for i in range(4)] == ["unknown", "straight", "left", "right"]
     with pytest.raises(ValueError, match="intent"):
         command_from_waymo_intent(7)

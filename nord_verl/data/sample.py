@@ -58,10 +58,15 @@ class SampleError(ValueError):
 
 
 def command_from_navsim(driving_command: Sequence[float]) -> str:
-    """NAVSIM ``ego_status.driving_command`` (one-hot [left, straight, right, unknown]) to a command."""
+    """NAVSIM ``ego_status.driving_command`` (one-hot [left, straight, right, unknown]) to a command.
+
+    Anything but exactly one 1 among 0s raises: ``argmax`` would silently call it "left".
+    """
     vector = np.asarray(driving_command, dtype=np.float64).reshape(-1)
-    if vector.shape != (4,):
-        raise ValueError(f"NAVSIM driving_command must have 4 entries, got {vector.tolist()}")
+    if vector.shape != (len(COMMANDS),) or not (np.isin(vector, (0.0, 1.0)).all() and vector.sum() == 1.0):
+        raise ValueError(
+            f"NAVSIM driving_command must be one-hot [left, straight, right, unknown], got {vector.tolist()}"
+        )
     return COMMANDS[int(np.argmax(vector))]
 
 
