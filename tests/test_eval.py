@@ -228,3 +228,36 @@ def test_generate_vllm_help_without_vllm() -> None:
     for option in ("--model", "--data", "--out", "--n", "--temperature", "--max-tokens"):
         assert option in out
     assert "0.01" in out
+
+
+def test_generate_vllm_prompts_match_verls_dataset(tmp_path: Path) -> None:
+    """The vLLM prompt text equals what verl's agent loop templates from NordDrivingDataset's
+    raw_prompt, and the images arrive resized within the row's pixel limits."""
+    from omegaconf import OmegaConf
+    from transformers import AutoProcessor
+
+    from nord_verl.data.dataset import NordDrivingDataset
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet
+    from nord_verl.demo.world import WorldSizes, build_world, split_items
+    from nord_verl.eval.generate_vllm import build_request, iter_rows
+    from nord_verl.model.checkpoint import prepare_checkpoint
+    from nord_verl.model.tiny import save_tiny_qwen2_5_vl
+
+    items = split_items(build_world(tmp_path / "world", WorldSizes(sft=1, rl=1, eval=1), progress=False), "rl")
+    written = write_rl_parquet([i.sample for i in items], tmp_path / "data", "rl", writer=WriterConfig(progress=False))
+    prepare_checkpoint(save_tiny_qwen2_5_vl(tmp_path / "base"), tmp_path / "model", progress=False)
+    processor = AutoProcessor.from_pretrained(tmp_path / "model")
+
+    (file, row), = list(iter_rows(written.shards))
+    request = build_request(processor, row, file)
+    config = OmegaConf.create({"prompt_key": "prompt", "image_key": "images", "max_prompt_length": 4096,
+                               "filter_overlong_prompts": False, "return_raw_chat": True})
+    dataset = NordDrivingDataset([str(p) for p in written.shards], processor.tokenizer, config, processor)
+    expected = processor.apply_chat_template(dataset[0]["raw_prompt"], tokenize=False, add_generation_prompt=True)
+    assert request["prompt"] == expected
+    assert request["prompt"].count("<|image_pad|>") == 3
+    images = request["multi_modal_data"]["image"]
+    assert len(images) == 3
+    for image, entry in zip(images, row["images"]):
+        pixels = image.size[0] * image.size[1]
+        assert entry["min_pixels"] <= pixels <= entry["max_pixels"] and image.size[0] % 28 == 0
