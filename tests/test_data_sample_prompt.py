@@ -104,6 +104,17 @@ def test_waymo_rater_shapes_are_checked():
         DrivingSample(**{**fields, "scene": WaymoRaterRef(np.zeros((2, 10, 2)), np.zeros(2), 5.0)})
 
 
+def test_waymo_rater_values_the_reward_would_refuse_fail_at_construction():
+    base = make_sample("w", PATHS, benchmark="waymo_e2e")
+    fields = {name: getattr(base, name) for name in DrivingSample.__dataclass_fields__}
+    with pytest.raises(SampleError, match=r"'w': field 'scene.rater_scores': .*\[0, 10\].*-1\.0"):
+        DrivingSample(**{**fields, "scene": WaymoRaterRef(np.zeros((2, 20, 2)), np.array([8.0, -1.0]), 5.0)})
+    with pytest.raises(SampleError, match=r"'w': field 'scene.rater_scores': .*10\.5"):
+        DrivingSample(**{**fields, "scene": WaymoRaterRef(np.zeros((1, 20, 2)), np.array([10.5]), 5.0)})
+    with pytest.raises(SampleError, match=r"'w': field 'scene.init_speed': .*-0\.5"):
+        DrivingSample(**{**fields, "scene": WaymoRaterRef(np.zeros((1, 20, 2)), np.array([9.0]), -0.5)})
+
+
 def test_missing_field_in_record_names_the_sample():
     record = make_sample("rec", PATHS).to_dict()
     del record["images"]["front_right"]

@@ -32,6 +32,8 @@ from typing import Any, Union
 
 import numpy as np
 
+from nord_verl.rewards.rfs import RFS_MAX
+
 BENCHMARKS: tuple[str, ...] = ("navsim", "waymo_e2e")
 
 CAMERAS: tuple[str, ...] = ("front_left", "front", "front_right")
@@ -130,7 +132,8 @@ class WaymoRaterRef:
     """WOD-E2E rater feedback of a frame (the RFS inputs, specs/rfs.md).
 
     ``rater_trajs  # [R, 20, 2]`` future (x, y) at 4 Hz over 5 s in the ego frame,
-    ``rater_scores  # [R]`` in [0, 10], ``init_speed`` [m/s].
+    ``rater_scores  # [R]`` in [0, 10], ``init_speed`` [m/s] >= 0. The checks are those of the
+    RFS reward's ground-truth parser, so a frame it would refuse fails when the data is built.
     """
 
     rater_trajs: np.ndarray
@@ -142,9 +145,15 @@ class WaymoRaterRef:
         scores = _float_array(sample_id, "scene.rater_scores", self.rater_scores, (trajs.shape[0],))
         if trajs.shape[0] == 0:
             raise SampleError(sample_id, "scene.rater_trajs", "holds no rater trajectory")
+        if np.any(scores < 0) or np.any(scores > RFS_MAX):
+            raise SampleError(
+                sample_id,
+                "scene.rater_scores",
+                f"must lie in [0, {RFS_MAX:g}] (-1 marks an unlabelled rater: drop it), got {scores.tolist()}",
+            )
         speed = self.init_speed
-        if not isinstance(speed, (int, float, np.floating, np.integer)) or not math.isfinite(float(speed)):
-            raise SampleError(sample_id, "scene.init_speed", f"must be a finite number, got {speed!r}")
+        if not isinstance(speed, (int, float, np.floating, np.integer)) or not math.isfinite(float(speed)) or speed < 0:
+            raise SampleError(sample_id, "scene.init_speed", f"must be a finite speed >= 0 m/s, got {speed!r}")
         return WaymoRaterRef(trajs, scores, float(speed))
 
     def to_dict(self) -> dict[str, Any]:
