@@ -74,10 +74,6 @@ def analyse(
     before = before or default_before
     after = after or default_after
 
-    def window(w):
-        keep = (stats.step >= w[0]) & (stats.step <= w[1])
-        return type(stats)(*(getattr(stats, f)[keep] for f in ("step", "scene", "size", "mean", "std")))
-
     summary = {
         "rollout_dir": str(rollout_dir),
         "field": field,
@@ -88,13 +84,13 @@ def analyse(
         "std": "sample std over the group (ddof=1), as GRPO divides by",
         "steps": steps.tolist(),
         "polarisation": {
-            "before": {"steps": list(before), **polarisation(window(before), bins, value_range)},
-            "after": {"steps": list(after), **polarisation(window(after), bins, value_range)},
+            "before": {"steps": list(before), **polarisation(stats.in_steps(before), bins, value_range)},
+            "after": {"steps": list(after), **polarisation(stats.in_steps(after), bins, value_range)},
         },
         "evolution": evolution(stats, bins, value_range),
         "tertile_improvement": tertile_improvement(stats, before, after),
     }
-    return summary, stats, window(before)
+    return summary, stats, stats.in_steps(before)
 
 
 def _json_ready(value):

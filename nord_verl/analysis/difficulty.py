@@ -36,6 +36,11 @@ class GroupStats:
     mean: np.ndarray  # [N] float64
     std: np.ndarray  # [N] float64 sample std (ddof = 1); 0 for a group of one
 
+    def in_steps(self, window: tuple[int, int]) -> "GroupStats":
+        """The groups whose step lies in ``[window[0], window[1]]``."""
+        keep = (self.step >= window[0]) & (self.step <= window[1])
+        return GroupStats(self.step[keep], self.scene[keep], self.size[keep], self.mean[keep], self.std[keep])
+
 
 def group_stats(table: RolloutTable) -> GroupStats:
     """Mean and sample std of the reward of every group, vectorised with bincount."""

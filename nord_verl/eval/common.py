@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -45,8 +46,18 @@ def load_tokenizer(args: argparse.Namespace):
     return AutoTokenizer.from_pretrained(source)
 
 
-def run_eval(args: argparse.Namespace, benchmark: str, scorer_kwargs: dict[str, Any]) -> tuple[Path, dict, list]:
-    """Read, join, score: returns ``(output dir, run info, scored samples)``."""
+@dataclass
+class EvalRun:
+    """What an evaluation read and scored."""
+
+    out: Path  # output directory (created)
+    info: dict  # dump, data files, codebook hash, dumped-vs-recomputed reward check
+    samples: list  # [Generation] as read (and joined)
+    scored: list  # [ScoredSample], same order
+
+
+def run_eval(args: argparse.Namespace, benchmark: str, scorer_kwargs: dict[str, Any]) -> EvalRun:
+    """Read the dump, join it to --data, check the codebook, score every answer."""
     from nord_verl.eval.dumps import attach_references, data_files, read_generations, read_reference_rows
     from nord_verl.eval.scoring import dumped_score_mismatch, score_samples
     from nord_verl.rewards.nord_reward import load_codebook
@@ -75,7 +86,7 @@ def run_eval(args: argparse.Namespace, benchmark: str, scorer_kwargs: dict[str, 
         "codebook_hash": codebook.codebook_hash,
         "dumped_vs_recomputed_reward": dumped_score_mismatch(scored),
     }
-    return out, info, (samples, scored)
+    return EvalRun(out, info, samples, scored)
 
 
 def write_outputs(out: Path, prefix: str, table, per_sample, summary: dict) -> list[Path]:

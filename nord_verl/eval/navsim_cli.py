@@ -21,12 +21,13 @@ def main(args: argparse.Namespace) -> int:
     from nord_verl.eval.tables import navsim_summary, navsim_table, per_sample_rows, token_counts
 
     kwargs = {k: v for k, v in (("scene_store", args.scene_store), ("scene_dir", args.scene_dir)) if v}
-    out, info, (samples, scored) = run_eval(args, "navsim", kwargs)
-    tokens = token_counts(scored, load_tokenizer(args), [s.texts for s in samples])
+    run = run_eval(args, "navsim", kwargs)
+    info, scored = run.info, run.scored
+    tokens = token_counts(scored, load_tokenizer(args), [s.texts for s in run.samples])
     summary = {**info, **navsim_summary(scored, args.best_of, tokens)}
     table = navsim_table(summary, args.name)
     keys = ("score", "format", "length", "pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
-    paths = write_outputs(out, "navsim", table, per_sample_rows(scored, keys, args.best_of), summary)
+    paths = write_outputs(run.out, "navsim", table, per_sample_rows(scored, keys, args.best_of), summary)
     print(table.markdown())
     mismatch = info["dumped_vs_recomputed_reward"]
     if mismatch and mismatch["over_1e-6"]:

@@ -14,8 +14,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from nord_verl.eval.tables import per_sample_rows, token_counts, waymo_summary, waymo_table
 
-    out, info, (samples, scored) = run_eval(args, "waymo", {})
-    tokens = token_counts(scored, load_tokenizer(args), [s.texts for s in samples])
+    run = run_eval(args, "waymo", {})
+    info, scored = run.info, run.scored
+    tokens = token_counts(scored, load_tokenizer(args), [s.texts for s in run.samples])
     summary = {**info, **waymo_summary(scored, tokens)}
     table = waymo_table(summary)
     keys = ("score", "format", "length", "rfs", "rfs_normalized", "ade_3s", "ade_5s")
@@ -23,7 +24,7 @@ def main(args: argparse.Namespace) -> int:
     per_sample.headers.insert(1, "scenario_cluster")
     for row, sample in zip(per_sample.rows, scored):
         row.insert(1, sample.extra_info.get("scenario_cluster") or "unknown")
-    paths = write_outputs(out, "waymo", table, per_sample, summary)
+    paths = write_outputs(run.out, "waymo", table, per_sample, summary)
     print(table.markdown())
     mismatch = info["dumped_vs_recomputed_reward"]
     if mismatch and mismatch["over_1e-6"]:
