@@ -1,9 +1,7 @@
 """nord scene v1 records (specs/scene_schema.md) and their storage."""
 
+from nord_verl.scenes.metric_cache import read_metric_cache
 from nord_verl.scenes.scene import EgoState, Scene, SceneFormatError
+from nord_verl.scenes.store import SceneStore, SceneStoreWriter, write_scene_store
 
-__all__ = ["EgoState", "Scene", "SceneFormatError"]
-from nord_verl.scenes.metric_cache import read_metric_cache  # noqa: E402
-from nord_verl.scenes.store import SceneStore, SceneStoreWriter, write_scene_store  # noqa: E402
-
-__all__ += ["SceneStore", "SceneStoreWriter", "read_metric_cache", "write_scene_store"]
+__all__ = ["EgoState", "Scene", "SceneFormatError", "SceneStore", "SceneStoreWriter", "read_metric_cache", "write_scene_store"]
