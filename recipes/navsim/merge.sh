@@ -16,11 +16,6 @@ python3 -m verl.model_merger merge \
   --local_dir "$STEP_DIR" \
   --target_dir "$TARGET_DIR"
 
-# The merged directory must carry the TRAJ tokenizer and nord_verl.json (codebook hash);
-# copy them from the step's huggingface/ folder when the merger did not.
-for f in nord_verl.json preprocessor_config.json tokenizer.json tokenizer_config.json chat_template.jinja; do
-  if [[ -f "$STEP_DIR/huggingface/$f" && ! -f "$TARGET_DIR/$f" ]]; then
-    cp "$STEP_DIR/huggingface/$f" "$TARGET_DIR/$f"
-  fi
-done
+# The merger writes config, tokenizer and processor from STEP_DIR/huggingface; the config keeps the
+# codebook record of prepare-checkpoint, which this check reads back.
 python3 -c "import sys; from nord_verl.model.checkpoint import read_checkpoint_info; print(read_checkpoint_info(sys.argv[1]))" "$TARGET_DIR"
