@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -324,3 +325,29 @@ def test_prepared_checkpoint_codebook_is_checked_by_the_reward_manager(checkpoin
     other = reordered.save(tmp_path / "kdisc_reordered.npz")
     with pytest.raises(ValueError, match=rf"checkpoint '{checkpoint}' records nord_codebook_hash='{recorded}'.*kdisc_reordered\.npz"):
         load_reward_manager(reward_config(checkpoint, codebook_path=str(other)), processor.tokenizer)
+
+
+# ----------------------------------------------------------------------------- command-line errors
+
+
+def test_build_codebook_input_errors_name_the_file_and_the_array(tmp_path, capsys):
+    np.savez(tmp_path / "flat.npz", poses_10hz=np.zeros((3, 4)))
+    (tmp_path / "text.npz").write_text("not an archive")
+    for name, message in (("flat.npz", "array 'poses_10hz' has shape [3, 4]"), ("text.npz", "not an .npz archive"), ("absent.npz", "no such file")):
+        with pytest.raises(SystemExit, match=rf"--input {tmp_path / name}: {re.escape(message)}"):
+            run_cli("build-codebook", "--input", tmp_path / name, "--output", tmp_path / "out.npz", "--no-progress")
+    assert not (tmp_path / "out.npz").exists()
+
+
+def test_score_navsim_unreadable_inputs_are_one_line_errors(tmp_path, capsys):
+    trajectories = tmp_path / "t.jsonl"
+    trajectories.write_text('{"token": "1e14b33638449cdd", "poses": "abc"}\n')
+    assert run_cli("score-navsim", tmp_path / "absent", trajectories) == 2
+    assert f"error: {tmp_path / 'absent'}: SCENES is neither" in capsys.readouterr().err
+    (tmp_path / "broken.store").write_bytes(b"garbage")
+    assert run_cli("score-navsim", tmp_path / "broken.store", trajectories) == 2
+    assert f"error: {tmp_path / 'broken.store'}: not a nord scene store" in capsys.readouterr().err
+    assert run_cli("score-navsim", PDM_PUBLIC / "scenes", tmp_path / "absent.jsonl") == 2
+    assert "absent.jsonl" in capsys.readouterr().err
+    assert run_cli("score-navsim", PDM_PUBLIC / "scenes", trajectories, "--quiet") == 1
+    assert "line 1: 'poses' is not a numeric [8, 3] or [G, 8, 3] array" in capsys.readouterr().err

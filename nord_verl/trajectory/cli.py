@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -65,14 +66,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _load_input(path: Path, key: str) -> list[np.ndarray]:
+    """The pose arrays of ``--input``; every problem is a SystemExit naming the file and the array."""
     if not path.is_file():
         raise SystemExit(f"--input {path}: no such file")
-    with np.load(path, allow_pickle=False) as archive:
-        if key in archive.files:
-            return [archive[key]]
-        if not archive.files:
-            raise SystemExit(f"--input {path}: the file holds no arrays")
-        return [archive[name] for name in archive.files]
+    if not zipfile.is_zipfile(path):
+        raise SystemExit(f"--input {path}: not an .npz archive (save the poses with numpy.savez)")
+    try:
+        with np.load(path, allow_pickle=False) as archive:
+            if not archive.files:
+                raise SystemExit(f"--input {path}: the file holds no arrays")
+            if key in archive.files:
+                arrays = {key: archive[key]}
+            else:
+                print(f"--input {path}: no array {key!r}; using all arrays {archive.files}", file=sys.stderr)
+                arrays = {name: archive[name] for name in archive.files}
+    except (OSError, ValueError, zipfile.BadZipFile) as error:
+        raise SystemExit(f"--input {path}: not a readable .npz of numeric arrays ({error})") from None
+    for name, array in arrays.items():
+        if array.ndim not in (2, 3) or array.shape[-1] != 3 or not np.issubdtype(array.dtype, np.number):
+            raise SystemExit(
+                f"--input {path}: array {name!r} has shape {list(array.shape)} and dtype {array.dtype}; "
+                "expected numeric [N, T, 3] or [T, 3] poses (x, y, heading) at 10 Hz"
+            )
+    return list(arrays.values())
 
 
 def main(args: argparse.Namespace) -> int:

@@ -12,7 +12,7 @@ counter-clockwise) at 0.5, 1.0, … 4.0 s. The candidates of a line are scored t
 paired with the PDM-Closed reference alone (official pairing). Writes one row per candidate
 (JSONL or CSV) and prints the means. As in NAVSIM's ``run_pdm_score``, a line whose scene or
 trajectory is broken is reported as invalid and left out of the means (``--strict`` stops);
-the exit status is then 1.
+the exit status is then 1. It is 2 when SCENES or TRAJECTORIES cannot be read at all.
 """
 
 from __future__ import annotations
@@ -49,9 +49,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     output = args.output or args.trajectories.with_suffix(".pdm.jsonl")
-    scenes = _SceneSource(args.scenes)
-    done, previous = _existing_rows(output) if args.resume else (set(), [])
-    lines = list(_read_lines(args.trajectories))
+    try:  # unusable inputs: one line naming the file, not a traceback
+        scenes = _SceneSource(args.scenes)
+        done, previous = _existing_rows(output) if args.resume else (set(), [])
+        lines = list(_read_lines(args.trajectories))
+    except (OSError, ValueError, LookupError) as error:
+        print(f"nord-verl score-navsim: error: {error}", file=sys.stderr)
+        return 2
     writer = _RowWriter(output, append=bool(args.resume and previous))
     rows = list(previous)
     try:
@@ -73,7 +77,10 @@ def _score_line(line_number: int, record: Any, scenes: _SceneSource, strict: boo
     try:
         if token is None or "poses" not in record:
             raise ValueError(f"line {line_number}: expected an object with 'token' and 'poses'")
-        poses = np.asarray(record["poses"], dtype=np.float64)
+        try:
+            poses = np.asarray(record["poses"], dtype=np.float64)
+        except (TypeError, ValueError) as error:
+            raise ValueError(f"line {line_number}: 'poses' is not a numeric [8, 3] or [G, 8, 3] array ({error})") from None
         poses = poses[None] if poses.ndim == 2 else poses
         results = pdm_score_batch(scenes.get(str(token)), poses)
     except (ValueError, LookupError, OSError) as error:
