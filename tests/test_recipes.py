@@ -376,3 +376,16 @@ def test_recipe_data_and_reward_sections_run_on_cpu(navsim_world) -> None:
     assert full["reward_score"] == pytest.approx(1.0) and full["reward_extra_info"]["pdm_score"] == pytest.approx(1.0)
     short = reward(" ".join(expert.split()[:7]))
     assert short["reward_extra_info"]["driving"] == 0.0 and short["reward_score"] == pytest.approx(0.25 / 1.5)
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+def test_merge_script_calls_verl_merger_and_checks_the_record(benchmark: str, navsim_world, tmp_path: Path) -> None:
+    _, _, model = navsim_world  # stands in for the merged directory: config.json carries the record
+    step = tmp_path / "global_step_7" / "actor"
+    calls = record_calls(RECIPES / benchmark / "merge.sh", tmp_path, {}, (str(step), str(model)))
+    (merge,) = calls
+    assert merge[:4] == ["-m", "verl.model_merger", "merge", "--backend"]
+    assert merge[merge.index("--local_dir") + 1] == str(step) and merge[merge.index("--target_dir") + 1] == str(model)
+    with pytest.raises(subprocess.CalledProcessError) as failure:  # a directory without the record is refused
+        record_calls(RECIPES / benchmark / "merge.sh", tmp_path, {}, (str(step), str(tmp_path)))
+    assert b"prepare-checkpoint" in failure.value.stderr
