@@ -71,11 +71,13 @@ def config_from_args(args: argparse.Namespace) -> DemoConfig:
 
 def main(args: argparse.Namespace) -> int:
     from nord_verl.demo.pipeline import run_demo
-    from nord_verl.demo.report import pdms_table
+    from nord_verl.demo.report import pdms_table, sampled_table
 
     summary = run_demo(config_from_args(args))
     print()
     print(pdms_table(summary.evals))
+    print()
+    print(sampled_table(summary.sampled))
     print()
     print(f"wall time {summary.timings['total']:.0f} s; report: {summary.artifacts['report']}")
     return 0

@@ -68,6 +68,39 @@ def evaluate_policy(policy, prompts: list[PromptTensors], score_group, seed: int
     return summarize(rewards), texts
 
 
+@dataclass
+class SampledResult:
+    """A policy's sampled behaviour: ``samples`` responses per scene at ``temperature``."""
+
+    temperature: float
+    samples: int
+    pdms_mean: float  # mean over scenes and samples
+    pdms_best_of_n: float  # mean over scenes of the best sample (NAVSIM's best-of-N oracle)
+    reward_mean: float
+    length_rate: float
+
+
+def evaluate_sampled(
+    policy, prompts: list[PromptTensors], score_group, seed: int, samples: int = 8, temperature: float = 1.0, batch_prompts: int = 8, desc: str = "sampled", progress: bool = True
+) -> SampledResult:
+    """``samples`` responses per prompt at the rollout temperature: what RL actually optimises."""
+    pdms, best, reward, length = [], [], [], []
+    for start in tqdm(range(0, len(prompts), batch_prompts), desc=desc, disable=not progress):
+        chunk = prompts[start : start + batch_prompts]
+        repeated = [p for p in chunk for _ in range(samples)]
+        responses = generate(
+            policy.model, repeated, policy.pad_id, policy.eos_id, policy.image_token_id, policy.max_new_tokens, temperature, seed + start, policy.suppressed_ids
+        )
+        for offset in range(len(chunk)):
+            group = score_group(start + offset, responses[offset * samples : (offset + 1) * samples])
+            scores = [r["pdm_score"] for r in group]
+            pdms += scores
+            best.append(max(scores))
+            reward += [r["score"] for r in group]
+            length += [r["length"] > 0 for r in group]
+    return SampledResult(temperature, samples, float(np.mean(pdms)), float(np.mean(best)), float(np.mean(reward)), float(np.mean(length)))
+
+
 def evaluate_planner(items: list[DemoItem], poses_fn) -> EvalResult:
     """PDMS of ``poses_fn(item) -> poses[8, 3]`` (ego frame, 0.5 .. 4.0 s) on every item."""
     from nord_verl.rewards.pdm import pdm_score

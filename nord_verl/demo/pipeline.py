@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from nord_verl.demo.evaluate import EvalResult, constant_velocity, evaluate_planner, evaluate_policy
+from nord_verl.demo.evaluate import EvalResult, SampledResult, constant_velocity, evaluate_planner, evaluate_policy, evaluate_sampled
 from nord_verl.demo.policy import answer_ids, encode_prompt
 from nord_verl.demo.train import ALGORITHMS, PolicyContext, RLConfig, RLStepLog, SFTConfig, run_rl, run_sft
 from nord_verl.demo.world import DemoItem, WorldSizes, build_world, split_items
@@ -66,6 +66,7 @@ class DemoSummary:
     timings: dict[str, float]
     sft_losses: list[float]
     evals: dict[str, EvalResult]
+    sampled: dict[str, SampledResult]  # per policy: 8 samples per eval scene at temperature 1.0
     rl_logs: dict[str, list[RLStepLog]]
     policy_change: dict[str, float]  # mean |Δθ| from the SFT weights, per algorithm
     artifacts: dict[str, str] = field(default_factory=dict)
@@ -76,6 +77,7 @@ class DemoSummary:
             "timings": self.timings,
             "sft_losses": self.sft_losses,
             "evals": {k: asdict(v) for k, v in self.evals.items()},
+            "sampled": {k: asdict(v) for k, v in self.sampled.items()},
             "rl_logs": {k: [asdict(s) for s in v] for k, v in self.rl_logs.items()},
             "policy_change": self.policy_change,
             "artifacts": self.artifacts,
@@ -203,6 +205,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     sft_losses = run_sft(policy, sft_prompts, sft_answers, config.sft, config.seed, config.progress)
     lap("sft")
     evals["SFT"], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc="eval SFT", progress=config.progress)
+    sampled = {"SFT": evaluate_sampled(policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc="sampled SFT", progress=config.progress)}
     lap("eval_sft")
     sft_state = copy.deepcopy(policy.model.state_dict())
 
@@ -218,7 +221,11 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         rl_logs[name] = run_rl(policy, spec, rl_prompts, rl_scorer, config.rl, config.seed, config.progress)
         lap(f"rl_{name}")
         policy_change[name] = _mean_abs_change(policy.model, sft_state)
-        evals[f"SFT + {spec.name}"], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc=f"eval {spec.name}", progress=config.progress)
+        label = f"SFT + {spec.name}"
+        evals[label], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc=f"eval {spec.name}", progress=config.progress)
+        sampled[label] = evaluate_sampled(
+            policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc=f"sampled {spec.name}", progress=config.progress
+        )
         lap(f"eval_{name}")
     policy.model.load_state_dict(sft_state)
     timings["total"] = time.perf_counter() - start
@@ -228,6 +235,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         timings=timings,
         sft_losses=sft_losses,
         evals=evals,
+        sampled=sampled,
         rl_logs=rl_logs,
         policy_change=policy_change,
     )

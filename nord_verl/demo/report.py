@@ -38,6 +38,14 @@ def pdms_table(evals: dict) -> str:
     return "\n".join(rows)
 
 
+def sampled_table(sampled: dict) -> str:
+    """Markdown table of the sampled evaluation (values x 100)."""
+    rows = ["| policy | mean PDMS | best-of-N PDMS | mean reward r | N tokens |", "|---|---:|---:|---:|---:|"]
+    for name, result in sampled.items():
+        rows.append(f"| {name} | {100 * result.pdms_mean:.2f} | {100 * result.pdms_best_of_n:.2f} | {100 * result.reward_mean:.2f} | {100 * result.length_rate:.2f} |")
+    return "\n".join(rows)
+
+
 def _plot_sft(path: Path, losses: list[float]) -> None:
     import matplotlib.pyplot as plt
 
@@ -169,6 +177,13 @@ Malformed responses score 0 on every metric. "expert via codebook" is the expert
 encoding to TRAJ tokens and decoding: the best a token policy can do with this codebook.
 
 ![PDMS](pdms.png)
+
+## The same policies sampled as in RL ({rl['group_size']} responses per eval scene, temperature {rl['temperature']})
+
+{sampled_table(summary.sampled)}
+
+RL optimises exactly this distribution. Greedy decoding (the table above) reads only its
+mode, so it can move much less than these numbers.
 
 ## Training curves
 

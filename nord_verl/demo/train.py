@@ -60,11 +60,11 @@ ALGORITHMS: dict[str, AlgorithmSpec] = {
 class RLConfig:
     """RL post-training budget and PPO settings (paper values where they fit a CPU)."""
 
-    steps: int = 24
+    steps: int = 30
     prompts_per_step: int = 8
     group_size: int = 8  # NoRD: 8 rollouts per prompt
     temperature: float = 1.0  # NoRD rollout temperature
-    lr: float = 3e-4  # [1] AdamW, constant (NoRD RL: constant lr)
+    lr: float = 1e-3  # [1] AdamW, constant as in NoRD RL; large because the model is tiny
     mini_batches: int = 2
     clip_ratio_low: float = 0.2  # NoRD: asymmetric clipping, low 0.2
     clip_ratio_high: float = 0.1  # NoRD: high 0.1
