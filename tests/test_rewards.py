@@ -201,6 +201,8 @@ def test_codebook_path_errors_are_clear(tmp_path, waymo_gt):
     junk.write_bytes(b"not a codebook")
     with pytest.raises(ValueError, match="cannot read the trajectory codebook"):
         compute_score("waymo_e2e", GOOD10, waymo_gt, {}, codebook_path=str(junk))
+    with pytest.raises(ValueError, match=r"vocab_size .*1000 \(reward kwarg codebook_vocab_size\)"):
+        compute_score("waymo_e2e", GOOD10, waymo_gt, {}, codebook_vocab_size=1000)
 
 
 def test_codebook_is_loaded_once_per_path(tmp_path, codebook):

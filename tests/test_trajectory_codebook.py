@@ -12,7 +12,7 @@ import pytest
 
 from nord_verl.trajectory import KDiscCodebook, VehicleBox
 from nord_verl.trajectory.box import summed_corner_distance
-from nord_verl.trajectory.codebook import shipped_codebook_path
+from nord_verl.trajectory.codebook import load_codebook, shipped_codebook_path
 from nord_verl.trajectory.kdisc import mean_segment
 from nord_verl.trajectory.se2 import compose, relative, shift_reference
 from nord_verl.trajectory.segments import cut_segments
@@ -257,6 +257,17 @@ def test_save_load_round_trip(tmp_path, small_logs: np.ndarray) -> None:
     for key in ("vocab_size", "epsilon", "box", "reference_point", "segment_seconds", "build_data", "sha256"):
         assert key in meta
     assert meta["sha256"] == codebook.codebook_hash
+
+
+def test_load_codebook_reads_each_file_once_and_names_the_default(tmp_path, monkeypatch, codebook: KDiscCodebook) -> None:
+    path = codebook.save(tmp_path / "cb.npz")
+    monkeypatch.chdir(tmp_path)
+    assert load_codebook("cb.npz") is load_codebook(path) is load_codebook(str(path))
+    assert load_codebook(None, 512) is load_codebook("default", 512) is KDiscCodebook.default(512)
+    with pytest.raises(FileNotFoundError, match="'missing.npz' does not exist"):
+        load_codebook("missing.npz")
+    with pytest.raises(ValueError, match="shipped codebooks have vocab_size"):
+        load_codebook(None, 1000)
 
 
 def test_load_refuses_tampered_or_foreign_files(tmp_path, codebook: KDiscCodebook) -> None:

@@ -19,7 +19,6 @@ way.
 
 from __future__ import annotations
 
-import functools
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -30,6 +29,7 @@ import numpy as np
 
 from nord_verl.data.sample import CAMERAS, DrivingSample, SampleError
 from nord_verl.trajectory.codebook import SEGMENT_SECONDS as TOKEN_DURATION_S  # [s] one token = one 0.5 s segment
+from nord_verl.trajectory.codebook import KDiscCodebook, load_codebook
 from nord_verl.trajectory.se2 import relative
 from nord_verl.trajectory.tokens import format_tokens
 
@@ -76,18 +76,9 @@ class PromptConfig:
             raise ValueError(f"PromptConfig.vocab_size must be a positive int, got {self.vocab_size!r}")
 
 
-@functools.lru_cache(maxsize=8)
-def _load_codebook(codebook_path: str | None, vocab_size: int):
-    from nord_verl.trajectory import KDiscCodebook
-
-    if codebook_path is None:
-        return KDiscCodebook.default(vocab_size=vocab_size)
-    return KDiscCodebook.load(codebook_path)
-
-
-def get_codebook(config: PromptConfig):
+def get_codebook(config: PromptConfig) -> KDiscCodebook:
     """The codebook a prompt config refers to (loaded once per process)."""
-    return _load_codebook(config.codebook_path, config.vocab_size)
+    return load_codebook(config.codebook_path, config.vocab_size)
 
 
 def _past_chain(sample: DrivingSample) -> np.ndarray:

@@ -19,7 +19,6 @@ from __future__ import annotations
 import importlib
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -96,27 +95,19 @@ def benchmark_for(data_source: str) -> DrivingBenchmark:
         ) from None
 
 
-@lru_cache(maxsize=8)
-def _load_codebook_cached(path: str | None, vocab_size: int):
-    from nord_verl.trajectory import KDiscCodebook
-
-    if path is None:
-        return KDiscCodebook.default(vocab_size)
-    try:
-        return KDiscCodebook.load(path)
-    except Exception as err:
-        raise ValueError(f"cannot read the trajectory codebook {path!r} (reward kwarg codebook_path): {err}") from err
-
-
 def load_codebook(path: str | Path | None = None, vocab_size: int = DEFAULT_CODEBOOK_VOCAB):
     """The k-disc codebook at ``path`` (``None`` or ``"default"``: the one shipped for
-    ``vocab_size``), loaded once per process and path."""
-    if path is not None and str(path) not in ("", "default"):
-        resolved = str(Path(path).expanduser().resolve())
-        if not Path(resolved).is_file():
-            raise FileNotFoundError(f"trajectory codebook {str(path)!r} (reward kwarg codebook_path) does not exist")
-        return _load_codebook_cached(resolved, int(vocab_size))
-    return _load_codebook_cached(None, int(vocab_size))
+    ``vocab_size``), loaded once per process and path; errors name the reward kwarg."""
+    from nord_verl.trajectory.codebook import load_codebook as load_trajectory_codebook
+
+    try:
+        return load_trajectory_codebook(path, int(vocab_size))
+    except FileNotFoundError as err:
+        raise FileNotFoundError(f"{err} (reward kwarg codebook_path)") from None
+    except ValueError as err:
+        if path is None or str(path) in ("", "default"):
+            raise ValueError(f"{err} (reward kwarg codebook_vocab_size)") from None
+        raise ValueError(f"cannot read the trajectory codebook {str(path)!r} (reward kwarg codebook_path): {err}") from err
 
 
 def _assemble(benchmark: DrivingBenchmark, parsed: ParsedOutput, metrics: Mapping[str, float] | None) -> dict[str, float]:

@@ -396,6 +396,22 @@ class KDiscCodebook:
         return _load_shipped(vocab_size)
 
 
+def load_codebook(path: str | Path | None = None, vocab_size: int = 2048) -> KDiscCodebook:
+    """The codebook saved at ``path``; for ``None``, ``""`` or ``"default"`` the shipped one of
+    ``vocab_size``. Each file is read once per process (cached by its resolved path)."""
+    if path is None or str(path) in ("", "default"):
+        return KDiscCodebook.default(vocab_size)
+    resolved = Path(path).expanduser().resolve()
+    if not resolved.is_file():
+        raise FileNotFoundError(f"trajectory codebook {str(path)!r} does not exist")
+    return _load_file(str(resolved))
+
+
+@functools.lru_cache(maxsize=8)
+def _load_file(path: str) -> KDiscCodebook:
+    return KDiscCodebook.load(path)
+
+
 def shipped_codebook_path(vocab_size: int) -> Path:
     """Path of the shipped ``nord_verl/assets/kdisc_<vocab_size>.npz``."""
     return Path(str(resources.files("nord_verl") / "assets" / f"kdisc_{vocab_size}.npz"))
