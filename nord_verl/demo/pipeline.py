@@ -17,6 +17,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from nord_verl.data.prompt import PromptConfig
 from nord_verl.demo.evaluate import EvalResult, SampledResult, constant_velocity, evaluate_planner, evaluate_policy, evaluate_sampled
 from nord_verl.demo.policy import answer_ids, encode_prompt
 from nord_verl.demo.train import ALGORITHMS, PolicyContext, RLConfig, RLStepLog, SFTConfig, run_rl, run_sft
@@ -183,8 +184,6 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     codebook = build_codebook(items, config.codebook_vocab, codebook_path, config.seed, config.progress)
     lap("codebook")
     policy, processor = prepare_policy(root / "model", config, codebook_path)
-    from nord_verl.data.prompt import PromptConfig
-
     prompt_config = PromptConfig(vocab_size=config.codebook_vocab, codebook_path=str(codebook_path))
     prompts = [encode_prompt(processor, item.sample, prompt_config, codebook) for item in tqdm(items, desc="prompts", disable=not config.progress)]
     lap("model_and_prompts")

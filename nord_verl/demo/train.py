@@ -287,8 +287,11 @@ def run_rl(
 def _select(batch: SequenceBatch, rows: np.ndarray) -> SequenceBatch:
     """Rows ``rows`` of a batch (pixel values follow their prompts: 3 images per row)."""
     rows_t = torch.as_tensor(rows, dtype=torch.long)
-    patches_per_row = batch.inputs["pixel_values"].shape[0] // batch.inputs["input_ids"].shape[0]
-    images_per_row = batch.inputs["image_grid_thw"].shape[0] // batch.inputs["input_ids"].shape[0]
+    n_rows = batch.inputs["input_ids"].shape[0]
+    patches_per_row, uneven_patches = divmod(batch.inputs["pixel_values"].shape[0], n_rows)
+    images_per_row, uneven_images = divmod(batch.inputs["image_grid_thw"].shape[0], n_rows)
+    if uneven_patches or uneven_images or len(torch.unique(batch.inputs["image_grid_thw"], dim=0)) != 1:
+        raise ValueError("mini-batch selection needs every prompt to carry the same image sizes (one CameraRig)")
     patch_rows = (rows_t[:, None] * patches_per_row + torch.arange(patches_per_row)).reshape(-1)
     image_rows = (rows_t[:, None] * images_per_row + torch.arange(images_per_row)).reshape(-1)
     inputs = {k: v[rows_t] for k, v in batch.inputs.items() if k not in ("pixel_values", "image_grid_thw")}
