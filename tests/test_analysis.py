@@ -114,17 +114,21 @@ def polarised_run(directory: Path, steps: int = 8, scenes: int = 60, seed: int =
         write_dump(directory, step, groups)
 
 
+def cli_args(module, argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser()
+    module.add_arguments(parser)
+    for action in parser._actions:
+        assert action.help, action.dest
+    return parser.parse_args(argv)
+
+
 def test_cli_writes_json_and_plots(tmp_path: Path) -> None:
     from nord_verl.analysis import cli
 
     dumps = tmp_path / "rollouts"
     polarised_run(dumps)
-    parser = argparse.ArgumentParser()
-    cli.add_arguments(parser)
-    for action in parser._actions:
-        assert action.help, action.dest
     out = tmp_path / "out"
-    args = parser.parse_args([str(dumps), "--out", str(out), "--no-progress", "--label", "synthetic"])
+    args = cli_args(cli, [str(dumps), "--out", str(out), "--no-progress", "--label", "synthetic"])
     assert cli.main(args) == 0
     summary = json.loads((out / "difficulty.json").read_text())
     assert summary["responses"] == 8 * 60 * 8 and summary["groups"] == 8 * 60 and summary["scenes"] == 60
@@ -139,6 +143,26 @@ def test_cli_writes_json_and_plots(tmp_path: Path) -> None:
     for name in ("polarisation.png", "group_mean_evolution.png", "tertile_improvement.png"):
         data = (out / name).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 5000, name
+
+
+def test_two_runs_are_compared(tmp_path: Path) -> None:
+    from nord_verl.analysis import cli
+
+    polarised_run(tmp_path / "grpo" / "rollouts", steps=4, scenes=30, seed=1)
+    polarised_run(tmp_path / "dr_grpo" / "rollouts", steps=4, scenes=30, seed=2)
+    out = tmp_path / "cmp"
+    args = cli_args(cli, [str(tmp_path / "grpo" / "rollouts"), str(tmp_path / "dr_grpo" / "rollouts"),
+                          "--label", "GRPO", "Dr. GRPO", "--out", str(out), "--no-progress"])
+    assert cli.main(args) == 0
+    comparison = json.loads((out / "comparison.json").read_text())
+    assert sorted(comparison) == ["Dr. GRPO", "GRPO"]
+    for label in comparison:
+        own = json.loads((out / label / "difficulty.json").read_text())
+        assert comparison[label]["mean_reward"] == own["evolution"]["mean_group_mean"]
+        assert set(comparison[label]["tertile_mean_delta"]) == {"low", "medium", "high"}
+    assert (out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
+    with pytest.raises(SystemExit, match="2 names for 1"):
+        cli.main(cli_args(cli, [str(tmp_path / "grpo" / "rollouts"), "--label", "a", "b"]))
 
 
 def test_bad_input_is_named(tmp_path: Path) -> None:

@@ -22,11 +22,13 @@ def _window(text: str) -> tuple[int, int]:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("rollout_dir", metavar="ROLLOUT_DIR",
+    parser.add_argument("rollout_dirs", nargs="+", metavar="ROLLOUT_DIR",
                         help="verl dump directory of '<step>.jsonl' files (trainer.rollout_data_dir, or "
-                             "trainer.validation_data_dir when validation used rollout.val_kwargs.n > 1)")
+                             "trainer.validation_data_dir when validation used rollout.val_kwargs.n > 1); "
+                             "several runs (e.g. GRPO and Dr. GRPO) are analysed alike and compared")
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="output directory for difficulty.json and the PNGs (default: ROLLOUT_DIR/difficulty)")
+                        help="output directory (default: ROLLOUT_DIR/difficulty for one run, "
+                             "FIRST_ROLLOUT_DIR/difficulty_comparison for several; one sub-folder per run then)")
     parser.add_argument("--field", default="score",
                         help="per-response number to analyse: 'score' (the NoRD reward r, in every dump) or a "
                              "reward_extra_info key of validation dumps such as 'pdm_score' (default: score)")
@@ -41,7 +43,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bins", type=int, default=20, help="histogram bins over the value range (default: 20)")
     parser.add_argument("--range", type=float, nargs=2, default=(0.0, 1.0), metavar=("LO", "HI"),
                         help="value range of --field for histograms and plots (default: 0 1)")
-    parser.add_argument("--label", default=None, help="run name used in plot titles (default: the directory name)")
+    parser.add_argument("--label", nargs="+", default=None,
+                        help="run names for titles and sub-folders, one per ROLLOUT_DIR (default: the directory names)")
     parser.add_argument("--no-plots", action="store_true", help="write difficulty.json only")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -103,31 +106,13 @@ def _json_ready(value):
     return value
 
 
-def main(args: argparse.Namespace) -> int:
-    from nord_verl.analysis.plots import plot_evolution, plot_polarisation, plot_tertiles
-
-    value_range = (float(args.range[0]), float(args.range[1]))
-    if not value_range[0] < value_range[1]:
-        raise SystemExit(f"--range {args.range}: LO must be below HI")
-    summary, stats, before_stats = analyse(
-        args.rollout_dir, args.field, args.scene_key, args.before, args.after, args.bins, value_range,
-        progress=not args.no_progress,
-    )
-    out = Path(args.out) if args.out else Path(args.rollout_dir) / "difficulty"
-    out.mkdir(parents=True, exist_ok=True)
-    label = args.label or Path(args.rollout_dir).resolve().name
-    (out / "difficulty.json").write_text(json.dumps(_json_ready(summary), indent=1) + "\n")
-    written = [out / "difficulty.json"]
-    if not args.no_plots:
-        written.append(plot_polarisation(before_stats, summary["polarisation"]["before"], out / "polarisation.png", label))
-        written.append(plot_evolution(summary["evolution"], out / "group_mean_evolution.png", label))
-        written.append(plot_tertiles(summary["tertile_improvement"], out / "tertile_improvement.png", label, value_range))
-
+def _report(summary: dict, field: str, label: str) -> None:
     pol = summary["polarisation"]["before"]
-    print(f"{summary['responses']} responses, {summary['groups']} groups, steps {summary['steps'][0]}..{summary['steps'][-1]}")
+    print(f"{label}: {summary['responses']} responses, {summary['groups']} groups, "
+          f"steps {summary['steps'][0]}..{summary['steps'][-1]}")
     evolution = summary["evolution"]
     for step, mean, std in zip(evolution["steps"], evolution["mean_group_mean"], evolution["mean_group_std"]):
-        print(f"  step {step}: mean {args.field} {mean:.4f}, mean group std {std:.4f}")
+        print(f"  step {step}: mean {field} {mean:.4f}, mean group std {std:.4f}")
     for name, region in pol["regions"].items():
         print(f"  steps {pol['steps']}: {name:>16}: {region['fraction']:6.1%} of groups, mean std {region['mean_std']:.3f}")
     tertiles = summary["tertile_improvement"]
@@ -135,6 +120,56 @@ def main(args: argparse.Namespace) -> int:
     for name, t in tertiles.get("tertiles", {}).items():
         if t["scenes"]:
             print(f"    {name:>6}: {t['scenes']} scenes, mean delta {t['mean_delta']:+.4f}, {t['fraction_improved']:.0%} improved")
+
+
+def main(args: argparse.Namespace) -> int:
+    from nord_verl.analysis.plots import plot_comparison, plot_evolution, plot_polarisation, plot_tertiles
+
+    value_range = (float(args.range[0]), float(args.range[1]))
+    if not value_range[0] < value_range[1]:
+        raise SystemExit(f"--range {args.range}: LO must be below HI")
+    runs = [Path(d) for d in args.rollout_dirs]
+    labels = args.label or [run.resolve().name for run in runs]
+    if len(labels) != len(runs):
+        raise SystemExit(f"--label: {len(labels)} names for {len(runs)} ROLLOUT_DIRs")
+    if len(set(labels)) != len(labels):
+        raise SystemExit(f"run names must differ, got {labels}; pass --label")
+    several = len(runs) > 1
+    out = Path(args.out) if args.out else runs[0] / ("difficulty_comparison" if several else "difficulty")
+    written, summaries = [], {}
+    for run, label in zip(runs, labels):
+        summary, _, before_stats = analyse(
+            run, args.field, args.scene_key, args.before, args.after, args.bins, value_range,
+            progress=not args.no_progress,
+        )
+        summaries[label] = summary
+        run_out = out / label if several else out
+        run_out.mkdir(parents=True, exist_ok=True)
+        (run_out / "difficulty.json").write_text(json.dumps(_json_ready(summary), indent=1) + "\n")
+        written.append(run_out / "difficulty.json")
+        if not args.no_plots:
+            written.append(plot_polarisation(before_stats, summary["polarisation"]["before"],
+                                             run_out / "polarisation.png", label))
+            written.append(plot_evolution(summary["evolution"], run_out / "group_mean_evolution.png", label))
+            written.append(plot_tertiles(summary["tertile_improvement"], run_out / "tertile_improvement.png", label,
+                                         value_range))
+        _report(summary, args.field, label)
+    if several:
+        comparison = {
+            label: {
+                "steps": s["evolution"]["steps"],
+                "mean_reward": s["evolution"]["mean_group_mean"],
+                "tertile_mean_delta": {k: t["mean_delta"] for k, t in s["tertile_improvement"].get("tertiles", {}).items()},
+                "tertile_fraction_improved": {
+                    k: t["fraction_improved"] for k, t in s["tertile_improvement"].get("tertiles", {}).items()
+                },
+            }
+            for label, s in summaries.items()
+        }
+        (out / "comparison.json").write_text(json.dumps(_json_ready(comparison), indent=1) + "\n")
+        written.append(out / "comparison.json")
+        if not args.no_plots:
+            written.append(plot_comparison(comparison, out / "comparison.png", args.field))
     for path in written:
         print(f"wrote {path}")
     return 0

@@ -88,3 +88,25 @@ def plot_tertiles(summary: dict, path: Path, label: str, value_range: tuple[floa
     fig.savefig(path, dpi=120)
     plt.close(fig)
     return path
+
+
+def plot_comparison(comparison: dict, path: Path, field: str) -> Path:
+    """Several runs: mean reward per step (left) and mean change of the group mean per variance
+    tertile between the two step windows (right; the paper's GRPO vs Dr. GRPO contrast)."""
+    plt = _pyplot()
+    fig, (left, right) = plt.subplots(1, 2, figsize=(11, 4), constrained_layout=True)
+    width = 0.8 / max(1, len(comparison))
+    for k, (label, run) in enumerate(comparison.items()):
+        left.plot(run["steps"], run["mean_reward"], lw=1.5, label=label)
+        deltas = [run["tertile_mean_delta"].get(name) for name in TERTILES]
+        right.bar(np.arange(len(TERTILES)) + (k - (len(comparison) - 1) / 2) * width,
+                  [np.nan if d is None else d for d in deltas], width=width, label=label)
+    left.set(xlabel="step", ylabel=f"mean {field}", title="mean reward per step")
+    left.legend(fontsize=8)
+    right.axhline(0.0, color="black", lw=0.8)
+    right.set_xticks(np.arange(len(TERTILES)), [f"{name} variance" for name in TERTILES])
+    right.set(ylabel="mean change of group mean", title="improvement by intra-group variance tertile")
+    right.legend(fontsize=8)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
