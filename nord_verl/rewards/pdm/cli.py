@@ -28,10 +28,10 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from nord_verl.rewards.navsim import METRIC_KEYS as RESULT_KEYS
+from nord_verl.rewards.navsim import find_scene, load_scene_json, result_dict
 from nord_verl.rewards.pdm.scorer import pdm_score_batch
 from nord_verl.scenes import Scene
-
-RESULT_KEYS = ("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
 COLUMNS = ("line", "token", "candidate", "valid", *RESULT_KEYS, "error")
 MAX_ERRORS_SHOWN = 20
 
@@ -89,14 +89,9 @@ def _score_line(line_number: int, record: Any, scenes: _SceneSource, strict: boo
         count = len(record["poses"]) if isinstance(record, dict) and np.ndim(record.get("poses")) == 3 else 1
         return [_invalid_row(line_number, token, i, f"{type(error).__name__}: {error}") for i in range(count)]
     return [
-        {"line": line_number, "token": token, "candidate": i, "valid": True, **_result_values(r), "error": ""}
+        {"line": line_number, "token": token, "candidate": i, "valid": True, **result_dict(r), "error": ""}
         for i, r in enumerate(results)
     ]
-
-
-def _result_values(result) -> dict[str, float]:
-    return {"pdm_score": result.score, "nc": result.nc, "dac": result.dac, "ddc": result.ddc,
-            "ttc": result.ttc, "ep": result.ep, "comfort": result.comfort}
 
 
 def _invalid_row(line_number: int, token: Any, candidate: int, error: str) -> dict[str, Any]:
@@ -105,34 +100,29 @@ def _invalid_row(line_number: int, token: Any, candidate: int, error: str) -> di
 
 
 class _SceneSource:
-    """Scenes by token from a directory of JSON files, one scene JSON file, or a scene store."""
+    """Scenes by token from a directory of JSON files, one scene JSON file (other tokens are
+    looked up next to it), or a scene store; found and cached as the NAVSIM reward does."""
 
     def __init__(self, path: Path):
-        self.path = path
-        self._store = None
-        self._cache: dict[str, Scene] = {}
+        self._single: Scene | None = None
+        self._location: dict[str, str] = {}
         if path.is_file() and path.suffix == ".json":
-            scene = Scene.from_json(path)
-            self._cache[scene.token] = scene
-            self.path = path.parent
+            self._single = load_scene_json(path)
+            self._location = {"scene_dir": str(path.parent)}
         elif path.is_file():
             from nord_verl.scenes.store import SceneStore
 
-            self._store = SceneStore.open(path)
-        elif not path.is_dir():
+            SceneStore.open(path)  # an unreadable store fails here, before any line is scored
+            self._location = {"scene_store": str(path)}
+        elif path.is_dir():
+            self._location = {"scene_dir": str(path)}
+        else:
             raise FileNotFoundError(f"{path}: SCENES is neither a directory of scene JSONs nor a scene store file")
 
     def get(self, token: str) -> Scene:
-        if self._store is not None:
-            if token not in self._store:
-                raise LookupError(f"{self.path}: scene store has no scene {token!r}")
-            return self._store.get(token)
-        if token not in self._cache:
-            path = self.path / f"{token}.json"
-            if not path.is_file():
-                raise LookupError(f"{path}: scene file not found")
-            self._cache[token] = Scene.from_json(path)
-        return self._cache[token]
+        if self._single is not None and self._single.token == token:
+            return self._single
+        return find_scene({"scene_token": token}, **self._location)
 
 
 def _read_lines(path: Path) -> Iterator[tuple[int, Any]]:
