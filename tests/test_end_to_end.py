@@ -351,3 +351,24 @@ def test_score_navsim_unreadable_inputs_are_one_line_errors(tmp_path, capsys):
     assert "absent.jsonl" in capsys.readouterr().err
     assert run_cli("score-navsim", PDM_PUBLIC / "scenes", trajectories, "--quiet") == 1
     assert "line 1: 'poses' is not a numeric [8, 3] or [G, 8, 3] array" in capsys.readouterr().err
+
+
+def test_converters_refuse_a_bad_codebook_before_converting(tmp_path, capsys):
+    shard = tmp_path / "in" / "val_1.tfrecord-00000-of-00001"
+    shard.parent.mkdir()
+    write_records(shard, [encode_e2ed_frame(synthetic_e2ed_frame(f"{0:032x}", 40, RATED_MOTION))])
+    waymo = ("convert-waymo", "--tfrecords", shard.parent, "--out", tmp_path / "waymo", "--workers", 1, "--no-progress")
+    assert run_cli(*waymo, "--codebook", tmp_path / "absent.npz") == 1
+    assert f"--codebook {tmp_path / 'absent.npz'}: trajectory codebook" in capsys.readouterr().err
+    assert run_cli(*waymo, "--vocab-size", 1000) == 1
+    assert "--vocab-size 1000: shipped codebooks have vocab_size (512, 2048)" in capsys.readouterr().err
+    assert not (tmp_path / "waymo").exists()  # nothing converted
+    (tmp_path / "clusters.json").write_text("{1")
+    assert run_cli(*waymo, "--scenario-clusters", tmp_path / "clusters.json") == 1
+    assert f"--scenario-clusters {tmp_path / 'clusters.json'}: not valid JSON" in capsys.readouterr().err
+
+    (tmp_path / "logs").mkdir()
+    navsim = ("convert-navsim", "--logs", tmp_path / "logs", "--sensors", tmp_path, "--split-yaml", tmp_path / "absent.yaml",
+              "--out", tmp_path / "navsim", "--no-progress")
+    assert run_cli(*navsim, "--vocab-size", 1000) == 1
+    assert "--vocab-size 1000: shipped codebooks" in capsys.readouterr().err

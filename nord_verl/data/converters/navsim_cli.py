@@ -40,6 +40,7 @@ from nord_verl.data.converters.openscene import (
     scene_to_sample,
     split_scenes,
 )
+from nord_verl.data.converters.prompt_options import prompt_config
 from nord_verl.data.sample import DrivingSample, NavsimSceneRef
 from nord_verl.scenes.metric_cache import MetricCacheError, metric_cache_paths, read_metric_cache
 from nord_verl.scenes.scene import SceneFormatError
@@ -251,6 +252,8 @@ def convert(args: argparse.Namespace) -> dict:
             raise ValueError(f"{flag} must be >= 1, got {value}")
     if args.past_frames < 0:
         raise ValueError(f"--past-frames must be >= 0, got {args.past_frames}")
+    if not args.no_parquet:
+        prompt_config(args)
     scene_filter = SceneFilter.from_yaml(args.split_yaml)
     name = args.name or args.split_yaml.stem
     out_dir = args.out / name
@@ -373,9 +376,8 @@ def _store_tokens(path: Path) -> list[str] | None:
 def write_parquet(name: str, out_dir: Path, samples: list[DrivingSample], args: argparse.Namespace) -> dict:
     from nord_verl.data.filters import RLSetConfig, build_rl_set, split_navsim_sft
     from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
-    from nord_verl.data.prompt import PromptConfig
 
-    prompt = PromptConfig(vocab_size=args.vocab_size, codebook_path=str(args.codebook) if args.codebook else None)
+    prompt = prompt_config(args)
     writer = WriterConfig(shard_size=args.shard_size, image_mode=args.image_mode, image_root=str(out_dir), progress=not args.no_progress)
     with_scene = [s for s in samples if s.scene is not None]
     rows: dict = {}

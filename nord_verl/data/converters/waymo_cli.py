@@ -29,6 +29,7 @@ from pathlib import Path
 
 from tqdm.auto import tqdm
 
+from nord_verl.data.converters.prompt_options import prompt_config
 from nord_verl.data.converters.tfrecord import TFRecordError, TFRecordStats, index_records
 from nord_verl.data.converters.waymo import ChunkTask, FrameSelection, convert_chunk, counts_path, set_frame_selection
 
@@ -122,7 +123,10 @@ def split_of(path: Path, split: str) -> str:
 def load_clusters(path: Path | None) -> dict[str, str] | None:
     if path is None:
         return None
-    raw = json.loads(path.read_text())
+    try:
+        raw = json.loads(path.read_text())
+    except json.JSONDecodeError as error:
+        raise ValueError(f"--scenario-clusters {path}: not valid JSON ({error})") from None
     if not isinstance(raw, dict):
         raise ValueError(f"{path}: expected a JSON object keyed by sequence id, got {type(raw).__name__}")
     clusters = {}
@@ -196,6 +200,8 @@ def check_args(args: argparse.Namespace) -> None:
             raise ValueError(f"{flag} must be >= 1, got {value}")
     if args.min_past_poses < 0:
         raise ValueError(f"--min-past-poses must be >= 0, got {args.min_past_poses}")
+    if not args.no_parquet:
+        prompt_config(args)
 
 
 def convert(args: argparse.Namespace) -> dict[str, dict]:
@@ -285,11 +291,10 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
 
 def write_parquet(split: str, split_dir: Path, sample_lines: list[str], args: argparse.Namespace) -> dict[str, int]:
     from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
-    from nord_verl.data.prompt import PromptConfig
     from nord_verl.data.sample import DrivingSample
 
     samples = [DrivingSample.from_dict(json.loads(line)) for line in sample_lines]
-    prompt = PromptConfig(vocab_size=args.vocab_size, codebook_path=str(args.codebook) if args.codebook else None)
+    prompt = prompt_config(args)
     writer = WriterConfig(
         shard_size=args.shard_size, image_mode=args.image_mode, image_root=str(split_dir), progress=not args.no_progress
     )
