@@ -5,8 +5,9 @@
 Prompts are built exactly as verl's agent loop builds them: the parquet's user turn with its
 three ``<image>`` placeholders replaced by the images (relative paths resolved against the
 parquet's directory, pixel limits from each image entry), through the checkpoint's chat
-template. Sampling follows the paper's validation setting (temperature 0.01, top-p 1);
-``--n 6`` gives the answers for the best-of-6 oracle. Each output line is
+template. Sampling follows the paper's validation setting (temperature 0.01, top-p 1); the
+best-of-6 oracle needs six different answers, so generate them with ``--n 6 --temperature 1.0``
+(the rollout temperature) — at 0.01 the six would be nearly identical. Each output line is
 ``{"id", "texts", "num_tokens", "data_source", "ground_truth", "extra_info"}``; lines already in
 ``--out`` are kept and their ids skipped, so an interrupted run resumes. vLLM is imported only
 when generating, so ``--help`` works without it.
@@ -32,7 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--data", nargs="+", required=True, metavar="PARQUET",
                         help="RL / evaluation parquet files (or .shards.json manifests) from nord-verl convert-*")
     parser.add_argument("--out", required=True, metavar="JSONL", help="answers file (appended to; existing ids skipped)")
-    parser.add_argument("--n", type=int, default=1, help="answers per sample (6 for the best-of-6 oracle; default: 1)")
+    parser.add_argument("--n", type=int, default=1,
+                        help="answers per sample (default: 1); for the best-of-6 oracle use --n 6 with a sampling "
+                             "temperature such as 1.0, since at 0.01 the answers are nearly identical")
     parser.add_argument("--temperature", type=float, default=VALIDATION_TEMPERATURE,
                         help=f"sampling temperature (paper validation: {VALIDATION_TEMPERATURE})")
     parser.add_argument("--top-p", type=float, default=1.0, help="nucleus sampling threshold (default: 1.0)")
