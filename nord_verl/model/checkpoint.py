@@ -198,7 +198,6 @@ def prepare_checkpoint(
     ``min_pixels`` / ``max_pixels`` default to the prompt builder's limits
     (:class:`nord_verl.data.prompt.PromptConfig`), so SFT, RL and evaluation see the same images.
     """
-    import torch
     from tqdm import tqdm
     from transformers import AutoModelForImageTextToText, AutoProcessor
 
@@ -234,22 +233,17 @@ def prepare_checkpoint(
 
     output_embeddings = model.get_output_embeddings()
     tied = output_embeddings is not None and output_embeddings.weight is input_embeddings.weight
-    old_input = input_embeddings.weight.detach().clone()
-    old_output = None if tied or output_embeddings is None else output_embeddings.weight.detach().clone()
     if new_rows != old_rows:
+        # Keeps the old rows; mean_resizing=False because every new row is set below.
         model.resize_token_embeddings(new_rows, mean_resizing=False)
     input_weight = model.get_input_embeddings().weight
-    with torch.no_grad():
-        input_weight[:old_rows] = old_input
     rng = np.random.default_rng(seed)
     _init_new_rows(input_weight, real_rows, traj_ids, old_rows, rng)
     output_embeddings = model.get_output_embeddings()
     if tied:
         if output_embeddings.weight is not input_weight:
             raise RuntimeError("resizing untied the input and output embeddings of a tied model")
-    elif old_output is not None:
-        with torch.no_grad():
-            output_embeddings.weight[:old_rows] = old_output
+    elif output_embeddings is not None:
         _init_new_rows(output_embeddings.weight, real_rows, traj_ids, old_rows, rng)
     steps.update()
 
