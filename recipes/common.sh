@@ -11,5 +11,8 @@ parquet_files() {
   fi
   python3 -c 'import sys
 from nord_verl.data.parquet import hydra_list, read_manifest
-print(hydra_list(read_manifest(sys.argv[1], sys.argv[2])))' "$dir" "$name"
+try:
+    print(hydra_list(read_manifest(sys.argv[1], sys.argv[2])))
+except FileNotFoundError as error:
+    sys.exit(f"{error} (or set TRAIN_FILES / VAL_FILES to a Hydra list of parquet files)")' "$dir" "$name"
 }
