@@ -372,3 +372,29 @@ def test_converters_refuse_a_bad_codebook_before_converting(tmp_path, capsys):
               "--out", tmp_path / "navsim", "--no-progress")
     assert run_cli(*navsim, "--vocab-size", 1000) == 1
     assert "--vocab-size 1000: shipped codebooks" in capsys.readouterr().err
+
+
+def test_convert_navsim_input_errors_name_the_file_and_the_field(tmp_path, capsys):
+    frames = synthetic_openscene_log("log_a", 14, ArcMotion(5.0, 0.0, 0.0), sensor_root=tmp_path / "sensors")
+    write_openscene_log(tmp_path / "logs" / "log_a.pkl", frames)
+    command = ("convert-navsim", "--logs", tmp_path / "logs", "--sensors", tmp_path / "sensors", "--out", tmp_path / "out",
+               "--workers", 1, "--no-progress")
+    for text, message in (
+        ("tokens: [", "not valid YAML"),
+        ("num_history_frames: four", "field 'num_history_frames': expected an integer, got 'four'"),
+        ("has_route: 'false'", "field 'has_route': expected true or false, got 'false'"),
+        ("frame_interval: 0", "SceneFilter: num_history_frames >= 1, num_future_frames >= 0 and frame_interval >= 1 needed"),
+    ):
+        (tmp_path / "split.yaml").write_text(text + "\n")
+        assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml") == 1
+        assert f"error: {tmp_path / 'split.yaml'}: {message}" in capsys.readouterr().err
+    (tmp_path / "split.yaml").write_text("log_names: [log_a]\n")
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "absent") == 1
+    assert f"--metric-cache {tmp_path / 'absent'}: folder not found" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "split" / "parts").exists()  # refused before any log was converted
+    (tmp_path / "empty_cache").mkdir()
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "empty_cache") == 1
+    assert f"--metric-cache {tmp_path / 'empty_cache'}: no metric_cache.pkl files" in capsys.readouterr().err
+    if METRIC_CACHE.is_dir():  # a cache of other scenes: converted (SFT only), with a warning
+        assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", METRIC_CACHE, "--name", "other") == 0
+        assert "none of the 2 cache files" in capsys.readouterr().err

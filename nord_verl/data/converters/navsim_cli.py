@@ -262,6 +262,8 @@ def convert(args: argparse.Namespace) -> dict:
         raise FileNotFoundError(f"--logs {args.logs}: folder not found")
     if not args.sensors.is_dir():
         raise FileNotFoundError(f"--sensors {args.sensors}: folder not found")
+    if args.metric_cache is not None and not args.metric_cache.is_dir():
+        raise FileNotFoundError(f"--metric-cache {args.metric_cache}: folder not found")
     _check_settings(
         out_dir,
         {
@@ -328,8 +330,19 @@ def convert(args: argparse.Namespace) -> dict:
 def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, out_dir: Path, report: dict, progress: bool) -> list[DrivingSample]:
     """Build OUT/<name>/scenes.store from the metric cache and point every matched sample at it."""
     paths = metric_cache_paths(args.metric_cache)
+    if not paths:
+        raise FileNotFoundError(
+            f"--metric-cache {args.metric_cache}: no metric_cache.pkl files "
+            "(expected metadata/*.csv or <log>/unknown/<token>/metric_cache.pkl below it)"
+        )
     tokens = [s.sample_id for s in samples]
     needed = sorted(t for t in set(tokens) if t in paths)
+    if tokens and not needed:
+        print(
+            f"convert-navsim: warning: none of the {len(paths)} cache files of --metric-cache {args.metric_cache} "
+            f"belongs to a sample of {args.split_yaml}; is it the cache of another split?",
+            file=sys.stderr,
+        )
     store_path = out_dir / STORE_NAME
     if _store_tokens(store_path) != needed:
         parts_dir = out_dir / "scene_store.parts"

@@ -82,6 +82,8 @@ class SceneFilter:
             config = yaml.safe_load(path.read_text())
         except FileNotFoundError:
             raise FileNotFoundError(f"{path}: split YAML not found") from None
+        except yaml.YAMLError as error:
+            raise ValueError(f"{path}: not valid YAML ({' '.join(str(error).split())})") from None
         if not isinstance(config, Mapping):
             raise ValueError(f"{path}: expected a YAML mapping, got {type(config).__name__}")
         for default in config.get("defaults") or []:
@@ -95,15 +97,28 @@ class SceneFilter:
         for key in ("log_names", "tokens"):
             if values.get(key) is not None and not isinstance(values[key], list):
                 raise ValueError(f"{path}: field {key!r}: expected a list, got {type(values[key]).__name__}")
-        return cls(
-            num_history_frames=int(values.get("num_history_frames", 4)),
-            num_future_frames=int(values.get("num_future_frames", 10)),
-            frame_interval=int(values.get("frame_interval", 1)),
-            has_route=bool(values.get("has_route", True)),
-            max_scenes=None if values.get("max_scenes") is None else int(values["max_scenes"]),
+        def integer(key: str, default: int | None) -> int | None:
+            value = values.get(key, default)
+            if value is None or (isinstance(value, int) and not isinstance(value, bool)):
+                return value
+            raise ValueError(f"{path}: field {key!r}: expected an integer, got {value!r}")
+
+        has_route = values.get("has_route", True)
+        if not isinstance(has_route, bool):
+            raise ValueError(f"{path}: field 'has_route': expected true or false, got {has_route!r}")
+        fields = dict(
+            num_history_frames=integer("num_history_frames", 4),
+            num_future_frames=integer("num_future_frames", 10),
+            frame_interval=integer("frame_interval", 1),
+            has_route=has_route,
+            max_scenes=integer("max_scenes", None),
             log_names=None if values.get("log_names") is None else tuple(str(n) for n in values["log_names"]),
             tokens=None if values.get("tokens") is None else frozenset(str(t) for t in values["tokens"]),
         )
+        try:
+            return cls(**fields)
+        except ValueError as error:
+            raise ValueError(f"{path}: {error}") from None
 
 
 def load_log(path: str | os.PathLike) -> list[dict[str, Any]]:
