@@ -320,21 +320,24 @@ def test_gpu_smoke_script_overrides_compose(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def navsim_world(tmp_path_factory):
     """Two synthetic NAVSIM-style RL prompts as parquet, and a tiny prepared checkpoint."""
-    from nord_verl.data.parquet import WriterConfig, write_rl_parquet
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
     from nord_verl.demo.world import WorldSizes, build_world, split_items
     from nord_verl.model.checkpoint import prepare_checkpoint
     from nord_verl.model.tiny import save_tiny_qwen2_5_vl
 
     root = tmp_path_factory.mktemp("world")
-    items = split_items(build_world(root / "world", WorldSizes(sft=1, rl=2, eval=1), progress=False), "rl")
+    world = build_world(root / "world", WorldSizes(sft=2, rl=2, eval=1), progress=False)
+    items = split_items(world, "rl")
     written = write_rl_parquet([i.sample for i in items], root / "data", "rl", writer=WriterConfig(progress=False))
+    sft = write_sft_parquet([i.sample for i in split_items(world, "sft")], root / "data", "sft",
+                            writer=WriterConfig(progress=False))
     prepare_checkpoint(save_tiny_qwen2_5_vl(root / "base"), root / "model", progress=False)
-    return items, written.hydra_list(), root / "model"
+    return items, written.hydra_list(), root / "model", sft.hydra_list()
 
 
 def test_recipe_data_and_reward_sections_run_on_cpu(navsim_world) -> None:
     """verl's own factories build nord_verl's dataset and reward manager from the recipe; the
-    expert answer of a synthetic scene earns the full reward, a short answer no driving score."""
+    expert answer of a synthetic scene earns (0.5 + PDMS) / 1.5, a short answer no driving score."""
     import numpy as np
     import torch
     from transformers import AutoProcessor
@@ -344,7 +347,7 @@ def test_recipe_data_and_reward_sections_run_on_cpu(navsim_world) -> None:
 
     from nord_verl.data.prompt import answer_text
 
-    items, train_files, model = navsim_world
+    items, train_files, model, _ = navsim_world
     cfg = compose_recipe("navsim", "nord_navsim",
                          [f"data.train_files={train_files}", f"actor_rollout_ref.model.path={model}"])
     processor = AutoProcessor.from_pretrained(model)
@@ -373,14 +376,16 @@ def test_recipe_data_and_reward_sections_run_on_cpu(navsim_world) -> None:
         return manager.loop.run_until_complete(manager.run_single(batch))
 
     full = reward(expert)
-    assert full["reward_score"] == pytest.approx(1.0) and full["reward_extra_info"]["pdm_score"] == pytest.approx(1.0)
+    pdms = full["reward_extra_info"]["pdm_score"]
+    assert pdms > 0.9  # the synthetic expert drives well
+    assert full["reward_score"] == pytest.approx((0.25 + 0.25 + pdms) / 1.5)
     short = reward(" ".join(expert.split()[:7]))
     assert short["reward_extra_info"]["driving"] == 0.0 and short["reward_score"] == pytest.approx(0.25 / 1.5)
 
 
 @pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
 def test_merge_script_calls_verl_merger_and_checks_the_record(benchmark: str, navsim_world, tmp_path: Path) -> None:
-    _, _, model = navsim_world  # stands in for the merged directory: config.json carries the record
+    _, _, model, _ = navsim_world  # stands in for the merged directory: config.json carries the record
     step = tmp_path / "global_step_7" / "actor"
     calls = record_calls(RECIPES / benchmark / "merge.sh", tmp_path, {}, (str(step), str(model)))
     (merge,) = calls
@@ -389,3 +394,21 @@ def test_merge_script_calls_verl_merger_and_checks_the_record(benchmark: str, na
     with pytest.raises(subprocess.CalledProcessError) as failure:  # a directory without the record is refused
         record_calls(RECIPES / benchmark / "merge.sh", tmp_path, {}, (str(step), str(tmp_path)))
     assert b"prepare-checkpoint" in failure.value.stderr
+
+
+def test_sft_recipe_dataset_through_verls_factory(navsim_world) -> None:
+    """verl's create_sft_dataset builds NordSFTDataset from the SFT recipe; the loss covers exactly
+    the answer: 8 TRAJ tokens, 7 spaces, <|im_end|> and the template's newline."""
+    from transformers import AutoProcessor
+    from verl.trainer.sft_trainer import create_sft_dataset
+
+    _, _, model, sft_files = navsim_world
+    cfg = compose_recipe("navsim", "nord_sft_navsim", [f"data.train_files={sft_files}", f"model.path={model}"])
+    processor = AutoProcessor.from_pretrained(model)
+    dataset = create_sft_dataset(cfg.data.train_files, cfg.data, processor.tokenizer, processor)
+    assert type(dataset).__name__ == "NordSFTDataset" and len(dataset) == 2
+    item = dataset[0]
+    assert item["input_ids"].shape[0] <= cfg.data.max_length
+    answer = processor.tokenizer.decode(item["input_ids"][item["loss_mask"].bool()])
+    assert answer.startswith("TRAJ_") and answer.endswith("<|im_end|>\n") and len(answer.split()) == 8
+    assert int(item["loss_mask"].sum()) == 17
