@@ -324,6 +324,7 @@ def test_scene_caches_are_freed_with_the_scene():
     fresh = Scene.from_json(DATA / "scenes" / f"{cases()[0]['token']}.json")
     pdm_score(fresh, np.array(cases()[0]["poses"]))
     assert fresh in geometry._GEOMETRY_CACHE and fresh in scorer._REFERENCE_METRICS
+    gc.collect()  # scenes other tests left in reference cycles go first, so only `fresh` is counted below
     before = len(geometry._GEOMETRY_CACHE), len(scorer._REFERENCE_CACHE)
     del fresh
     gc.collect()
