@@ -108,7 +108,7 @@ def _plot_pdms(path: Path, evals: dict) -> None:
     bars = ax.barh(names, values, color=["0.7"] * 3 + ["tab:blue", "tab:orange", "tab:green"][: len(names) - 3])
     ax.bar_label(bars, fmt="%.1f", padding=2)
     ax.set_xlabel("PDMS on the eval split")
-    ax.set_xlim(0, 105)
+    ax.set_xlim(0, 112)
     ax.invert_yaxis()
     fig.tight_layout()
     fig.savefig(path, dpi=110)
