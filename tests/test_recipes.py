@@ -412,3 +412,22 @@ def test_sft_recipe_dataset_through_verls_factory(navsim_world) -> None:
     answer = processor.tokenizer.decode(item["input_ids"][item["loss_mask"].bool()])
     assert answer.startswith("TRAJ_") and answer.endswith("<|im_end|>\n") and len(answer.split()) == 8
     assert int(item["loss_mask"].sum()) == 17
+
+
+@pytest.mark.parametrize("benchmark", sorted(BENCHMARKS))
+def test_reward_section_loads_through_verl(benchmark: str, navsim_world) -> None:
+    """The reward section resolves as verl's RewardLoopWorker resolves it: the pkg:// reward
+    function imports and the nord_traj manager accepts the prepared tokenizer and codebook."""
+    from transformers import AutoTokenizer
+    from verl.trainer.ppo.reward import get_custom_reward_fn, load_reward_manager
+
+    _, _, model, _ = navsim_world
+    cfg = compose_recipe(benchmark, BENCHMARKS[benchmark]["rl"], [f"actor_rollout_ref.model.path={model}"])
+    compute_score = get_custom_reward_fn(cfg)  # verl wraps it with the reward kwargs bound
+    own, other = ("navsim", "waymo_e2e") if benchmark == "navsim" else ("waymo_e2e", "navsim")
+    with pytest.raises(ValueError, match=f"scores data_source '{own}' only"):
+        compute_score(data_source=other, solution_str="TRAJ_0001", ground_truth=None, extra_info={})
+    manager = load_reward_manager(cfg, AutoTokenizer.from_pretrained(model), reward_router_address=None,
+                                  reward_model_tokenizer=None)
+    assert type(manager).__name__ == "NordTrajRewardManager"
+    assert manager.codebook.vocab_size == cfg.reward.reward_kwargs.codebook_vocab_size
