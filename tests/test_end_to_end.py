@@ -176,7 +176,12 @@ def waymo_rl(tmp_path_factory) -> Path:
     (root / "in").mkdir()
     write_records(root / "in" / "val_202504211843.tfrecord-00000-of-00002", [encode_e2ed_frame(f) for f in frames[:2]])
     write_records(root / "in" / "val_202504211843.tfrecord-00001-of-00002", [encode_e2ed_frame(f) for f in frames[2:]])
-    assert run_cli("convert-waymo", "--tfrecords", root / "in", "--out", root / "out", "--workers", 1, "--no-progress") == 0
+    (root / "clusters.json").write_text(json.dumps({f"{1:032x}": {"scenario_cluster": "Cut_ins"}}))
+    status = run_cli(
+        "convert-waymo", "--tfrecords", root / "in", "--out", root / "out", "--scenario-clusters", root / "clusters.json",
+        "--workers", 1, "--no-progress",
+    )
+    assert status == 0
     report = json.loads((root / "out" / "val" / "report.json").read_text())
     assert report["parquet"] == {"sft": 4, "rl": 1}
     return root / "out" / "val"
@@ -220,6 +225,17 @@ def test_waymo_chain_tfrecord_to_reward(waymo_rl, processor, manager, tmp_path):
     assert out["reward_score"] == pytest.approx(expected_waymo_reward(gt_tokens, ground_truth, format_ok=False)[0], abs=1e-12)
     out = score(manager, reward_input(batch, 0, prompt, response_ids(tokenizer, "go straight")))
     assert out["reward_score"] == 0.0 and set(out["reward_extra_info"]) == set(info)
+
+    # `nord-verl eval-waymo` on a generation dump of the same answer, joined to the RL parquet by sample id
+    sample_id = batch["extra_info"][0]["sample_id"]
+    dump = tmp_path / "generations.jsonl"
+    dump.write_text(json.dumps({"id": sample_id, "text": gt_tokens}) + "\n")
+    assert run_cli("eval-waymo", dump, "--data", waymo_rl / "rl.shards.json", "--out", tmp_path / "eval", "--no-progress") == 0
+    import pandas as pd
+
+    (row,) = pd.read_csv(tmp_path / "eval" / "waymo_per_sample.csv").to_dict("records")
+    assert (row["id"], row["scenario_cluster"]) == (sample_id, "Cut_ins")
+    assert row["rfs"] == pytest.approx(rfs, abs=1e-12) and row["score"] == pytest.approx(expected, abs=1e-12)
 
 
 # ----------------------------------------------------------------------------- NAVSIM
@@ -274,7 +290,7 @@ def test_navsim_chain_logs_and_metric_cache_to_reward_and_score_navsim(navsim_rl
     assert sorted(batch["reward_model"][i]["ground_truth"] for i in range(2)) == sorted(CACHE_TOKENS.values())
     tokenizer = processor.tokenizer
     codebook = KDiscCodebook.default()
-    lines, from_manager = [], []
+    lines, from_manager, answers = [], [], {}
     for row in range(len(batch["data_source"])):
         extra = batch["extra_info"][row]
         token = extra["scene_token"]
@@ -294,6 +310,7 @@ def test_navsim_chain_logs_and_metric_cache_to_reward_and_score_navsim(navsim_rl
             )
             assert out["reward_score"] == pytest.approx((0.5 + direct.score) / 1.5, abs=1e-12)
             lines.append({"token": token, "poses": poses_2hz.tolist()})
+            answers.setdefault(token, []).append(answer)
             from_manager.append([info[k] for k in PDM_KEYS])
         # a malformed answer (7 tokens) is not scored
         seven = " ".join(extra["gt_tokens"].split()[:7])
@@ -310,6 +327,20 @@ def test_navsim_chain_logs_and_metric_cache_to_reward_and_score_navsim(navsim_rl
     rows = [json.loads(line) for line in results.read_text().splitlines()]
     assert [r["token"] for r in rows] == [line["token"] for line in lines]
     assert np.allclose([[r[k] for k in PDM_KEYS] for r in rows], from_manager, rtol=0, atol=1e-12)
+
+    # `nord-verl eval-navsim` on a generation dump of the same answers, joined to the RL parquet by sample id
+    dump = tmp_path / "generations.jsonl"
+    dump.write_text("".join(json.dumps({"id": token, "texts": texts}) + "\n" for token, texts in answers.items()))
+    eval_dir = tmp_path / "eval"
+    status = run_cli("eval-navsim", dump, "--data", navsim_rl / "rl.shards.json", "--best-of", 3, "--out", eval_dir, "--no-progress")
+    assert status == 0
+    import pandas as pd
+
+    per_scene = pd.read_csv(eval_dir / "navsim_per_sample.csv", dtype={"id": str}).set_index("id")
+    for k, token in enumerate(answers):
+        scores = [s[0] for s in from_manager[3 * k : 3 * k + 3]]
+        assert per_scene.loc[token, "pdm_score"] == pytest.approx(scores[0], abs=1e-12)
+        assert per_scene.loc[token, "bon_pdm_score"] == pytest.approx(max(scores), abs=1e-12)
 
 
 # ----------------------------------------------------------------------------- checkpoint
