@@ -32,7 +32,8 @@ from nord_verl.trajectory.tokens import format_tokens, parse_tokens
 
 pytest.importorskip("qwen_vl_utils")
 
-PDM_PUBLIC = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "pdm_public"
+REPO = Path(__file__).resolve().parents[1]
+PDM_PUBLIC = REPO.parent / "shared" / "data" / "pdm_public"
 METRIC_CACHE = PDM_PUBLIC / "metric_cache"
 LEGACY_DATA_YAML = Path(__import__("verl").__file__).parent / "trainer" / "config" / "data" / "legacy_data.yaml"
 NAVSIM_KEYS = {"score", "format", "length", "driving", "num_tokens", "pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort"}
@@ -286,8 +287,14 @@ def navsim_answers(token: str, gt_tokens: str) -> list[str]:
 
 
 def test_navsim_chain_logs_and_metric_cache_to_reward_and_score_navsim(navsim_rl, processor, manager, tmp_path):
+    from verl.trainer.ppo.reward import get_custom_reward_fn
+
     batch, data_config = rl_batch([navsim_rl / "rl-00000.parquet"], processor, tmp_path / "cache")
     assert sorted(batch["reward_model"][i]["ground_truth"] for i in range(2)) == sorted(CACHE_TOKENS.values())
+    naive_config = OmegaConf.create(
+        {"reward": {"custom_reward_function": {"path": str(REPO / "reward_fns" / "navsim_pdm.py"), "name": "compute_score"}}}
+    )
+    navsim_compute_score = get_custom_reward_fn(naive_config)
     tokenizer = processor.tokenizer
     codebook = KDiscCodebook.default()
     lines, from_manager, answers = [], [], {}
@@ -309,6 +316,9 @@ def test_navsim_chain_logs_and_metric_cache_to_reward_and_score_navsim(navsim_rl
                 [direct.nc, direct.dac, direct.ddc, direct.ttc, direct.ep, direct.comfort], abs=1e-12
             )
             assert out["reward_score"] == pytest.approx((0.5 + direct.score) / 1.5, abs=1e-12)
+            # the same numbers through verl's naive manager path: reward_fns/navsim_pdm.py on the decoded text
+            text = tokenizer.decode(response_ids(tokenizer, answer), skip_special_tokens=True)
+            assert navsim_compute_score("navsim", text, batch["reward_model"][row]["ground_truth"], extra) == info
             lines.append({"token": token, "poses": poses_2hz.tolist()})
             answers.setdefault(token, []).append(answer)
             from_manager.append([info[k] for k in PDM_KEYS])
