@@ -38,7 +38,7 @@ MAX_ERRORS_SHOWN = 20
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.RawDescriptionHelpFormatter
-    parser.description = __doc__.split("\n", 2)[2]
+    parser.description = __doc__.split("\n", 2)[2].replace("``", "").replace("::", ":")  # plain text, not reST
     parser.add_argument("scenes", metavar="SCENES", type=Path, help="directory of <token>.json scene records, one scene .json file, or a scene store file")
     parser.add_argument("trajectories", metavar="TRAJECTORIES", type=Path, help="JSONL: one {'token', 'poses'} object per line (poses [8, 3] or [G, 8, 3])")
     parser.add_argument("-o", "--output", type=Path, default=None, help="per-candidate results; .csv writes CSV, anything else JSONL (default: TRAJECTORIES with suffix .pdm.jsonl)")
