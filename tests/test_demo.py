@@ -160,3 +160,28 @@ def test_cli_help_explains_every_option():
     args = parser.parse_args(["--quick", "--rl-steps", "3"])
     config = cli.config_from_args(args)
     assert config.rl.steps == 3 and config.world.sft == cli.QUICK["sft_scenes"]
+
+
+def test_bad_settings_name_the_field():
+    from nord_verl.demo.train import RLConfig, SFTConfig
+    from nord_verl.demo.world import WorldSizes
+
+    with pytest.raises(ValueError, match="RLConfig.group_size"):
+        RLConfig(group_size=1)
+    with pytest.raises(ValueError, match="mini_batches"):
+        RLConfig(prompts_per_step=3, group_size=3, mini_batches=2)
+    with pytest.raises(ValueError, match="SFTConfig.steps"):
+        SFTConfig(steps=0)
+    with pytest.raises(ValueError, match="WorldSizes.eval"):
+        WorldSizes(eval=0)
+    with pytest.raises(ValueError, match="family"):
+        make_scene(0, "roundabout")
+
+
+def test_demo_is_a_nord_verl_command(capsys):
+    from nord_verl.cli import main
+
+    with pytest.raises(SystemExit) as exit_info:
+        main(["demo", "--help"])
+    assert exit_info.value.code == 0
+    assert "--rl-steps" in capsys.readouterr().out

@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     defaults = DemoConfig()
     parser.add_argument("--out", default=defaults.out, help="output directory: data, codebook, checkpoints, report.md, plots, summary.json (default: %(default)s)")
     parser.add_argument("--seed", type=int, default=defaults.seed, help="seed of the world, the model init, SFT and both RL runs (default: %(default)s)")
-    parser.add_argument("--quick", action="store_true", help=f"a smoke run of about a minute ({', '.join(f'{k}={v}' for k, v in QUICK.items())}); explicit options still win")
+    parser.add_argument("--quick", action="store_true", help=f"a smoke run of well under a minute ({', '.join(f'{k}={v}' for k, v in QUICK.items())}); explicit options still win")
     parser.add_argument("--sft-scenes", type=int, default=None, help=f"scenes in the (deliberately small) SFT split (default: {defaults.world.sft})")
     parser.add_argument("--rl-scenes", type=int, default=None, help=f"scenes in the RL prompt split (default: {defaults.world.rl})")
     parser.add_argument("--eval-scenes", type=int, default=None, help=f"held-out scenes for PDMS before/after RL (default: {defaults.world.eval})")
@@ -73,7 +73,11 @@ def main(args: argparse.Namespace) -> int:
     from nord_verl.demo.pipeline import run_demo
     from nord_verl.demo.report import pdms_table, sampled_table
 
-    summary = run_demo(config_from_args(args))
+    try:
+        config = config_from_args(args)
+    except ValueError as error:
+        raise SystemExit(f"nord-verl demo: {error}") from None
+    summary = run_demo(config)
     print()
     print(pdms_table(summary.evals))
     print()

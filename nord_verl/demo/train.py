@@ -25,6 +25,12 @@ from tqdm.auto import tqdm
 from nord_verl.demo.policy import PromptTensors, SequenceBatch, collate, generate, response_log_probs
 
 
+def _check_positive(owner: str, **values: float) -> None:
+    for key, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}.{key} must be positive, got {value!r}")
+
+
 @dataclass(frozen=True)
 class SFTConfig:
     """Supervised fine-tuning of the random-init model on the small split."""
@@ -35,6 +41,9 @@ class SFTConfig:
     warmup_ratio: float = 0.03  # NoRD SFT: cosine schedule, warmup 0.03, grad clip 1
     max_grad_norm: float = 1.0
     weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        _check_positive("SFTConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr)
 
 
 @dataclass(frozen=True)
@@ -72,6 +81,11 @@ class RLConfig:
     max_grad_norm: float = 1.0
 
     def __post_init__(self) -> None:
+        _check_positive(
+            "RLConfig", steps=self.steps, prompts_per_step=self.prompts_per_step, group_size=self.group_size, lr=self.lr, mini_batches=self.mini_batches
+        )
+        if self.group_size < 2:
+            raise ValueError(f"RLConfig.group_size must be >= 2 (a group of one has no baseline), got {self.group_size}")
         if (self.prompts_per_step * self.group_size) % self.mini_batches:
             raise ValueError(
                 f"RLConfig: prompts_per_step*group_size={self.prompts_per_step * self.group_size} "
