@@ -174,7 +174,8 @@ temperature {rl['temperature']}, lr {rl['lr']}, clip low/high {rl['clip_ratio_lo
 {pdms_table(summary.evals)}
 
 Malformed responses score 0 on every metric. "expert via codebook" is the expert after
-encoding to TRAJ tokens and decoding: the best a token policy can do with this codebook.
+encoding to TRAJ tokens and decoding: what perfect imitation of the expert scores with
+this codebook.
 
 ![PDMS](pdms.png)
 
