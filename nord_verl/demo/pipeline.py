@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import json
 import time
+import warnings
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -70,6 +71,7 @@ class DemoSummary:
     sampled: dict[str, SampledResult]  # per policy: 8 samples per eval scene at temperature 1.0
     rl_logs: dict[str, list[RLStepLog]]
     policy_change: dict[str, float]  # mean |Δθ| from the SFT weights, per algorithm
+    codebook: dict = field(default_factory=dict)  # the codebook's build metadata
     artifacts: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -81,6 +83,7 @@ class DemoSummary:
             "sampled": {k: asdict(v) for k, v in self.sampled.items()},
             "rl_logs": {k: [asdict(s) for s in v] for k, v in self.rl_logs.items()},
             "policy_change": self.policy_change,
+            "codebook": self.codebook,
             "artifacts": self.artifacts,
         }
 
@@ -90,10 +93,13 @@ def build_codebook(items: list[DemoItem], vocab_size: int, path: Path, seed: int
     from nord_verl.trajectory import KDiscCodebook
 
     trajectories = np.stack([np.concatenate([np.zeros((1, 3)), item.expert_10hz]) for item in items if item.split != "eval"])  # [N, 41, 3]
-    # a disc radius below the default keeps the codebook made of discs on this small set
-    codebook = KDiscCodebook.build(
-        trajectories, vocab_size=vocab_size, epsilon=0.05, seed=seed, description="nord-verl demo synthetic experts", progress=progress
-    )
+    # With the default disc radius the few segments of this set run out before the vocabulary
+    # is full and the rest is filled by farthest-point sampling (recorded in the codebook's
+    # metadata and the report). A smaller radius avoids that but reconstructs held-out
+    # experts worse (PDMS through the codebook 90.8 at 0.05 m vs 94.6 by default, 64 eval scenes).
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message="k-disc pool emptied")
+        codebook = KDiscCodebook.build(trajectories, vocab_size=vocab_size, seed=seed, description="nord-verl demo synthetic experts", progress=progress)
     codebook.save(path)
     return codebook
 
@@ -237,6 +243,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         sampled=sampled,
         rl_logs=rl_logs,
         policy_change=policy_change,
+        codebook=dict(codebook.metadata),
     )
     summary.artifacts = write_report(root, summary)
     (root / "summary.json").write_text(json.dumps(summary.to_json(), indent=1))

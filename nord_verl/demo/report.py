@@ -159,10 +159,12 @@ def write_report(root: Path, summary) -> dict[str, str]:
     timing_rows = "\n".join(f"| {k} | {v:.1f} |" for k, v in summary.timings.items())
     change_rows = "\n".join(f"| {names[k]} | {v:.3e} |" for k, v in summary.policy_change.items())
     world = summary.config["world"]
+    book = summary.codebook
     text = f"""# nord-verl demo report
 
 Synthetic world: {world['sft']} SFT / {world['rl']} RL / {world['eval']} eval scenes,
-codebook of {summary.config['codebook_vocab']} TRAJ tokens, tiny Qwen2.5-VL
+codebook of {summary.config['codebook_vocab']} TRAJ tokens ({book.get('n_disc_tokens')} k-disc,
+{book.get('n_farthest_point_tokens')} farthest-point, from {book.get('n_segments')} expert segments), tiny Qwen2.5-VL
 (hidden {summary.config['model']['hidden_size']}, {summary.config['model']['num_layers']} layers, random init).
 SFT: {summary.config['sft']['steps']} steps of batch {summary.config['sft']['batch_size']}.
 RL: {rl['steps']} steps x {rl['prompts_per_step']} prompts x group {rl['group_size']},
