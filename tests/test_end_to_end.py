@@ -388,9 +388,9 @@ def test_score_navsim_unreadable_inputs_are_one_line_errors(tmp_path, capsys):
     (tmp_path / "broken.store").write_bytes(b"garbage")
     assert run_cli("score-navsim", tmp_path / "broken.store", trajectories) == 2
     assert f"error: {tmp_path / 'broken.store'}: not a nord scene store" in capsys.readouterr().err
-    assert run_cli("score-navsim", PDM_PUBLIC / "scenes", tmp_path / "absent.jsonl") == 2
+    assert run_cli("score-navsim", tmp_path, tmp_path / "absent.jsonl") == 2
     assert "absent.jsonl" in capsys.readouterr().err
-    assert run_cli("score-navsim", PDM_PUBLIC / "scenes", trajectories, "--quiet") == 1
+    assert run_cli("score-navsim", tmp_path, trajectories, "--quiet") == 1
     assert "line 1: 'poses' is not a numeric [8, 3] or [G, 8, 3] array" in capsys.readouterr().err
 
 
