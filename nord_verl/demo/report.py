@@ -2,8 +2,8 @@
 
 Plots: ``sft_loss.png`` (SFT cross-entropy per step), ``rl_reward.png`` (mean NoRD reward and
 mean PDMS of the rollouts per RL step, one line per algorithm), ``group_stats.png`` (group
-mean vs group std of every rollout group, coloured by step: NoRD's difficulty-bias picture)
-and ``pdms.png`` (the PDMS table as bars). ``cameras.png`` shows the three views of a few
+mean vs group std of every rollout group, and advantage size vs group std, coloured by
+step: NoRD's difficulty-bias picture) and ``pdms.png`` (the PDMS table as bars). ``cameras.png`` shows the three views of a few
 eval scenes, so a reader sees what the model sees.
 """
 
@@ -82,18 +82,26 @@ def _plot_rewards(path: Path, rl_logs: dict, names: dict[str, str]) -> None:
 def _plot_group_stats(path: Path, rl_logs: dict, names: dict[str, str]) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, max(len(rl_logs), 1), figsize=(4.5 * max(len(rl_logs), 1), 3.6), squeeze=False)
-    for ax, (key, logs) in zip(axes[0], rl_logs.items()):
+    columns = max(len(rl_logs), 1)
+    fig, axes = plt.subplots(2, columns, figsize=(4.5 * columns, 7.0), squeeze=False)
+    for column, (key, logs) in enumerate(rl_logs.items()):
         means = np.concatenate([log.group_means for log in logs])
         stds = np.concatenate([log.group_stds for log in logs])
+        scale = np.concatenate([log.group_abs_advantages for log in logs])
         steps = np.concatenate([[log.step + 1] * len(log.group_means) for log in logs])
-        points = ax.scatter(means, stds, c=steps, cmap="viridis", s=14)
-        ax.set_xlabel("group mean reward")
-        ax.set_ylabel("group std of reward")
-        ax.set_title(names[key])
-        ax.set_xlim(-0.02, 1.02)
-        ax.grid(alpha=0.3)
-        fig.colorbar(points, ax=ax, label="RL step")
+        top, bottom = axes[0, column], axes[1, column]
+        points = top.scatter(means, stds, c=steps, cmap="viridis", s=14)
+        top.set_xlabel("group mean reward")
+        top.set_ylabel("group std of reward")
+        top.set_title(names[key])
+        top.set_xlim(-0.02, 1.02)
+        fig.colorbar(points, ax=top, label="RL step")
+        points = bottom.scatter(stds, scale, c=steps, cmap="viridis", s=14)
+        bottom.set_xlabel("group std of reward")
+        bottom.set_ylabel("mean |advantage| in the group")
+        fig.colorbar(points, ax=bottom, label="RL step")
+        for ax in (top, bottom):
+            ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
@@ -194,8 +202,10 @@ mode, so it can move much less than these numbers.
 
 ![RL reward](rl_reward.png)
 
-Group mean vs group std of the reward of every RL rollout group (NoRD section 3: GRPO
-divides by the std, so high-variance groups get the same weight as near-unanimous ones):
+Top: group mean vs group std of the reward of every RL rollout group. Bottom: the size
+of the advantages each group received. GRPO divides by the group std, so a near-unanimous
+group is pushed as hard as a high-variance one; Dr. GRPO's advantages grow with the
+spread of the group (NoRD section 3, difficulty bias):
 
 ![group statistics](group_stats.png)
 

@@ -156,6 +156,7 @@ class RLStepLog:
     length_rate: float
     group_means: list[float]
     group_stds: list[float]
+    group_abs_advantages: list[float]  # mean |advantage| of each group's responses
     pg_loss: float
     ppo_kl: float
     clipfrac: float
@@ -287,6 +288,7 @@ def run_rl(
             length_rate=float(np.mean([r["length"] > 0 for r in rewards])),
             group_means=group_scores.mean(-1).tolist(),
             group_stds=group_scores.std(-1).tolist(),
+            group_abs_advantages=advantages[:, 0].abs().view(-1, config.group_size).mean(-1).tolist(),
             pg_loss=float(np.mean(pg_losses)),
             ppo_kl=float(np.mean(step_metrics.get("actor/ppo_kl", [0.0]))),
             clipfrac=float(np.mean(step_metrics.get("actor/pg_clipfrac", [0.0]))),
