@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import io
 import json
 from pathlib import Path
 
@@ -83,6 +84,22 @@ def test_binary_round_trip_is_exact_and_compact():
 def test_binary_rejects_garbage():
     with pytest.raises(SceneFormatError, match="store.bin"):
         Scene.from_bytes(b"not an npz", source="store.bin")
+
+
+def test_binary_record_missing_a_part_names_it():
+    blob = Scene.from_json(SCENE_PATHS[0]).to_bytes()
+    with np.load(io.BytesIO(blob)) as npz:
+        arrays = {name: npz[name] for name in npz.files}
+    meta = json.loads(arrays["meta"].tobytes())
+    del meta["route_lane_ids"]
+    for broken, part in (
+        ({k: v for k, v in arrays.items() if k != "centerline"}, "centerline"),
+        ({**arrays, "meta": np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)}, "route_lane_ids"),
+    ):
+        buffer = io.BytesIO()
+        np.savez(buffer, **broken)
+        with pytest.raises(SceneFormatError, match=f"store.bin: .*'{part}'"):
+            Scene.from_bytes(buffer.getvalue(), source="store.bin")
 
 
 def test_holes_and_non_default_vehicle_survive_round_trips(record):

@@ -49,6 +49,11 @@ DEFAULT_OBJECT_HEIGHT = 1.5  # [m] scene_schema.md §2.5; stored, never scored
 
 _EGO_FIELDS = ("x", "y", "heading", "vx", "vy", "ax", "ay")
 _VEHICLE_FIELDS = ("width", "front_length", "rear_length", "wheel_base")
+# what Scene.to_bytes writes: the npz arrays and the keys of its JSON "meta" array
+_BINARY_ARRAYS = ("meta", "ego", "pdm_closed", "object_velocity", "object_height", "object_boxes",
+                  "map_coords", "map_ring_offsets", "map_polygon_offsets", "centerline")
+_BINARY_META = ("format", "token", "log_name", "time_us", "vehicle", "object_tokens", "object_types",
+                "map_ids", "map_layers", "route_lane_ids")
 
 
 class SceneFormatError(ValueError):
@@ -232,6 +237,12 @@ class Scene:
             raise SceneFormatError(f"{source}: not a nord scene v1 binary record ({e})") from None
         if meta.get("format") != SCENE_FORMAT:
             raise SceneFormatError(f"{source}: field 'format': expected {SCENE_FORMAT!r}, got {meta.get('format')!r}")
+        for name in _BINARY_ARRAYS:
+            if name not in arrays:
+                raise SceneFormatError(f"{source}: binary record lacks the array {name!r}")
+        for name in _BINARY_META:
+            if name not in meta:
+                raise SceneFormatError(f"{source}: binary record lacks the meta field {name!r}")
         map_polygons = np.empty(len(meta["map_ids"]), dtype=object)
         if len(meta["map_ids"]):
             map_polygons[:] = list(
