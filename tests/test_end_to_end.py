@@ -433,6 +433,8 @@ def test_convert_navsim_input_errors_name_the_file_and_the_field(tmp_path, capsy
     assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "absent") == 1
     assert f"--metric-cache {tmp_path / 'absent'}: folder not found" in capsys.readouterr().err
     assert not (tmp_path / "out" / "split" / "parts").exists()  # refused before any log was converted
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--scene-store-ref", "scenes.store") == 1
+    assert "--scene-store-ref scenes.store: give an absolute path" in capsys.readouterr().err
     (tmp_path / "empty_cache").mkdir()
     assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "empty_cache") == 1
     assert f"--metric-cache {tmp_path / 'empty_cache'}: no metric_cache.pkl files" in capsys.readouterr().err

@@ -75,7 +75,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--scene-store-ref", default=None,
-        help="the scene-store path written into samples and RL rows (default: the absolute path of OUT/<name>/scenes.store); "
+        help="the absolute scene-store path written into samples and RL rows (default: the absolute path of OUT/<name>/scenes.store); "
         "set it to where the store will be on the training machines",
     )
     parser.add_argument("--cache-chunk-size", type=int, default=256, help="metric-cache files per scene-store part (default 256)")
@@ -264,6 +264,11 @@ def convert(args: argparse.Namespace) -> dict:
         raise FileNotFoundError(f"--sensors {args.sensors}: folder not found")
     if args.metric_cache is not None and not args.metric_cache.is_dir():
         raise FileNotFoundError(f"--metric-cache {args.metric_cache}: folder not found")
+    if args.scene_store_ref is not None and not os.path.isabs(args.scene_store_ref):
+        raise ValueError(
+            f"--scene-store-ref {args.scene_store_ref}: give an absolute path; the reward workers resolve it "
+            "in their own working directory"
+        )
     _check_settings(
         out_dir,
         {
