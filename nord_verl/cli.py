@@ -2,13 +2,15 @@
 
 Subcommands are listed here with their module; a module is imported only when its
 command runs, so `nord-verl --help` stays fast. Each command module defines
-``add_arguments(parser)`` and ``main(args) -> int``.
+``add_arguments(parser)`` and ``main(args) -> int``. A ``ValueError`` or ``OSError`` that
+escapes a command is bad input: it is printed as one line and the exit status is 2.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import sys
 from dataclasses import dataclass
 
@@ -57,7 +59,15 @@ def main(argv: list[str] | None = None) -> int:
     sub_parser = argparse.ArgumentParser(prog=f"nord-verl {command.name}", description=command.help)
     module.add_arguments(sub_parser)
     args = sub_parser.parse_args(argv[1:])
-    return int(module.main(args) or 0)
+    try:
+        return int(module.main(args) or 0)
+    except (ValueError, OSError) as error:
+        # Bad input (a missing file, a wrong field) deserves one line, not a traceback;
+        # NORD_VERL_TRACEBACK=1 shows the traceback when debugging.
+        if os.environ.get("NORD_VERL_TRACEBACK"):
+            raise
+        print(f"nord-verl {command.name}: error: {error}", file=sys.stderr)
+        return 2
 
 
 if __name__ == "__main__":
