@@ -292,22 +292,21 @@ def test_navsim_rollout_decodes_eight_tokens(monkeypatch, manager, tokenizer, pr
         seen.update(shape=poses_10hz.shape, extra_info=extra_info)
         return [dict(pdm_score=0.9, nc=1.0, dac=1.0, ddc=1.0, ttc=1.0, ep=0.8, comfort=1.0)] * len(poses_10hz)
 
-    real = nr._import
-    monkeypatch.setattr(nr, "_import", lambda spec: fake_navsim if spec.endswith(":navsim_driving_scores") else real(spec))
+    fakes = {":navsim_driving_scores": fake_navsim, ":scene_for_sample": lambda ground_truth, extra_info, **kw: None}
+    monkeypatch.setattr(nr, "_import", lambda spec: fakes[spec[spec.index(":"):]])
     item = _agent_loop_item(prompt_ids, _spaced(tokenizer, IDS10[:8]), "navsim", None, {"token": "abc", "index": 4})
     info = _run(manager, item)["reward_extra_info"]
     assert seen["shape"] == (1, 40, 3) and seen["extra_info"]["token"] == "abc"
     assert info["driving"] == 0.9 and info["score"] == pytest.approx((0.5 + 0.9) / 1.5)
 
 
-def test_missing_scene_raises_instead_of_scoring_zero(monkeypatch, manager, tokenizer, prompt_ids):
-    def no_scene(poses_10hz, ground_truth, extra_info, **kwargs):
-        raise KeyError(f"scene {extra_info['token']!r} is not in the scene store")
+def test_missing_scene_raises_instead_of_scoring_zero(manager, tokenizer, prompt_ids):
+    from nord_verl.rewards.navsim import SceneNotFoundError
 
-    monkeypatch.setattr(nr, "_import", lambda spec: no_scene)
-    item = _agent_loop_item(prompt_ids, _spaced(tokenizer, IDS10[:8]), "navsim", None, {"token": "missing"})
-    with pytest.raises(KeyError, match="not in the scene store"):
-        _run(manager, item)
+    for response in (_spaced(tokenizer, IDS10[:8]), tokenizer.encode("no tokens") + [tokenizer.eos_token_id]):
+        item = _agent_loop_item(prompt_ids, response, "navsim", "missing", {"scene_token": "missing"})
+        with pytest.raises(SceneNotFoundError, match="scene 'missing' has no location"):
+            _run(manager, item)
 
 
 def test_reward_loop_worker_end_to_end(tokenizer_dir, tokenizer, prompt_ids, waymo_gt):

@@ -107,10 +107,14 @@ def test_navsim_needs_eight_tokens(monkeypatch, codebook):
         seen["shape"], seen["kwargs"] = poses_10hz.shape, kwargs
         return [{"pdm_score": 0.6, "nc": 1.0, "dac": 1.0, "ddc": 1.0, "ttc": 1.0, "ep": 0.2, "comfort": 1.0}] * len(poses_10hz)
 
-    real_import = nr._import
-    monkeypatch.setattr(nr, "_import", lambda spec: fake_navsim if spec.endswith(":navsim_driving_scores") else real_import(spec))
+    def fake_scene(ground_truth, extra_info, **kwargs):
+        seen["located"] = extra_info["token"]
+        return "the scene"
+
+    fakes = {":navsim_driving_scores": fake_navsim, ":scene_for_sample": fake_scene}
+    monkeypatch.setattr(nr, "_import", lambda spec: fakes[spec[spec.index(":"):]])
     eight = compute_score("navsim", format_tokens(IDS10[:8]), {}, {"token": "abc"}, scene_store="/x")
-    assert set(eight) == NAVSIM_KEYS
+    assert set(eight) == NAVSIM_KEYS and seen["located"] == "abc"
     assert seen["shape"] == (1, 40, 3) and seen["kwargs"] == {"scene_store": "/x"}
     assert eight["driving"] == 0.6 and eight["ep"] == 0.2
     assert eight["score"] == pytest.approx((0.25 + 0.25 + 0.6) / 1.5)
@@ -119,8 +123,19 @@ def test_navsim_needs_eight_tokens(monkeypatch, codebook):
     assert ten["score"] == pytest.approx(0.25 / 1.5)
 
 
+def test_navsim_missing_scene_raises_even_for_malformed_output(tmp_path):
+    from nord_verl.rewards.navsim import SceneNotFoundError
+
+    for text in (GOOD10, "no tokens at all", format_tokens(IDS10[:8])):
+        with pytest.raises(SceneNotFoundError, match="neither 'scene_path' nor 'scene_token'"):
+            compute_score("navsim", text, None, {"index": 3})
+        with pytest.raises(SceneNotFoundError, match="scene file not found"):
+            compute_score("navsim", text, "abc", {"scene_token": "abc"}, scene_dir=str(tmp_path))
+
+
 def test_navsim_scorer_breaking_its_contract_is_loud(monkeypatch):
-    monkeypatch.setattr(nr, "_import", lambda spec: lambda poses, gt, info, **kw: [{"pdm_score": 1.0}] * len(poses))
+    located = {":scene_for_sample": lambda gt, info, **kw: gt}
+    monkeypatch.setattr(nr, "_import", lambda spec: located.get(spec[spec.index(":"):]) or (lambda poses, gt, info, **kw: [{"pdm_score": 1.0}] * len(poses)))
     with pytest.raises(RuntimeError, match=r"without \['nc'"):
         compute_score("navsim", format_tokens(IDS10[:8]), {}, {})
 

@@ -14,7 +14,9 @@ Where the scene comes from (first match wins):
 
 Scenes are cached per process (JSON files in an LRU, stores by their own cache), together
 with the geometry and the simulated reference the scorer builds on first use. A missing
-scene is a broken setup and raises; a non-finite trajectory (model output) scores 0.
+scene is a broken setup and raises, for malformed outputs too (the NoRD reward locates the
+scene of every sample with :func:`scene_for_sample`); a non-finite trajectory (model output)
+scores 0.
 """
 
 from __future__ import annotations
@@ -49,14 +51,15 @@ def navsim_driving_scores(
 ) -> list[dict[str, float]]:
     """Per rollout the PDM score and its sub-metrics: keys ``pdm_score, nc, dac, ddc, ttc, ep, comfort``.
 
-    The scorer takes the 2 Hz poses ``poses_10hz[:, 4::5]`` (t = 0.5 … 4.0 s). `ground_truth`
-    is not used: the PDM score needs the scene, not the logged trajectory. A rollout with
-    any non-finite pose scores 0 on every key. Reward kwargs
-    ``scene_store`` / ``scene_dir`` give default scene locations (see the module docstring).
+    The scorer takes the 2 Hz poses ``poses_10hz[:, 4::5]`` (t = 0.5 … 4.0 s). The PDM score
+    needs the scene, not the logged trajectory: a :class:`Scene` as `ground_truth` (from
+    :func:`scene_for_sample`) is used as it is, anything else is ignored and the scene is
+    found from `extra_info` and the reward kwargs ``scene_store`` / ``scene_dir`` (see the
+    module docstring). A rollout with any non-finite pose scores 0 on every key.
     """
     poses_10hz = _check_poses_10hz(poses_10hz)
     poses = poses_10hz[:, POSES_PER_SEGMENT - 1 :: POSES_PER_SEGMENT]  # [G, 8, 3] at t = 0.5 … 4.0 s
-    scene = find_scene(extra_info, **kwargs)
+    scene = ground_truth if isinstance(ground_truth, Scene) else find_scene(extra_info, **kwargs)
     finite = np.isfinite(poses_10hz).all(axis=(1, 2))
     results: list[dict[str, float]] = [dict.fromkeys(METRIC_KEYS, 0.0) for _ in range(len(poses))]
     if finite.any():
@@ -76,6 +79,11 @@ def result_dict(result: PDMResult) -> dict[str, float]:
         "ep": result.ep,
         "comfort": result.comfort,
     }
+
+
+def scene_for_sample(ground_truth: Any, extra_info: Mapping[str, Any] | None, **kwargs: Any) -> Scene:
+    """The scene of one sample (``ground_truth``, the scene token, is not needed to find it)."""
+    return find_scene(extra_info, **kwargs)
 
 
 def find_scene(extra_info: Mapping[str, Any] | None, scene_store: str | None = None, scene_dir: str | None = None, **_: Any) -> Scene:

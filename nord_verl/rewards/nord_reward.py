@@ -46,8 +46,9 @@ class DrivingBenchmark:
     driving_key: str  # the sub-metric used as r_d
     metric_keys: tuple[str, ...]  # keys of the scorer's per-trajectory dicts
     scorer: str  # "module:function" with signature (poses_10hz[G, 5N, 3], ground_truth, extra_info, **kw) -> list[dict]
-    # "module:function" (ground_truth, extra_info) -> what the scorer gets as ground_truth; it runs
-    # on every sample, malformed ones too, so broken labels fail loudly and are parsed only once
+    # "module:function" (ground_truth, extra_info, **scorer_kwargs) -> what the scorer gets as
+    # ground_truth; it runs on every sample, malformed ones too, so broken labels or a missing
+    # scene fail loudly instead of scoring 0, and are parsed only once
     prepare_ground_truth: str | None = None
 
     @property
@@ -80,6 +81,7 @@ BENCHMARKS: dict[str, DrivingBenchmark] = {
         driving_key="pdm_score",
         metric_keys=("pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort"),
         scorer="nord_verl.rewards.navsim:navsim_driving_scores",
+        prepare_ground_truth="nord_verl.rewards.navsim:scene_for_sample",
     ),
 }
 
@@ -137,7 +139,7 @@ def score_outputs(
     ones are decoded together and scored in one call of the driving scorer."""
     benchmark = benchmark_for(data_source)
     if benchmark.prepare_ground_truth is not None:
-        ground_truth = _import(benchmark.prepare_ground_truth)(ground_truth, extra_info)
+        ground_truth = _import(benchmark.prepare_ground_truth)(ground_truth, extra_info, **scorer_kwargs)
     complete = [i for i, o in enumerate(outputs) if len(o.token_ids) == benchmark.num_tokens]
     metrics: list[Mapping[str, float] | None] = [None] * len(outputs)
     if complete:

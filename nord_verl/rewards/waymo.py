@@ -58,10 +58,10 @@ def _as_float_array(value: Any) -> np.ndarray:
 
 
 def parse_ground_truth(
-    ground_truth: Mapping[str, Any] | WaymoFrameLabels, extra_info: Mapping[str, Any] | None = None
+    ground_truth: Mapping[str, Any] | WaymoFrameLabels, extra_info: Mapping[str, Any] | None = None, **_: Any
 ) -> WaymoFrameLabels:
     """Validate one frame's ground truth; raise ``ValueError`` naming the bad field.
-    Already parsed labels pass through."""
+    Already parsed labels pass through; reward kwargs are accepted and unused."""
     if isinstance(ground_truth, WaymoFrameLabels):
         return ground_truth
     where = _where(extra_info)
