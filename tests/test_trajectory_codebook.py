@@ -345,3 +345,13 @@ def test_build_codebook_command_from_npz(tmp_path, small_logs: np.ndarray) -> No
     np.savez(tmp_path / "ragged.npz", **ragged)
     assert main(["build-codebook", "--input", str(tmp_path / "ragged.npz"), "--output", str(output), "--vocab-size", "8", "--epsilon", "0.05", "--no-progress"]) == 0
     assert KDiscCodebook.load(output).metadata["n_segments"] == sum((20 + 10 * i - 1) // 5 for i in range(5))
+
+
+def test_build_codebook_default_refuses_options_the_recipe_fixes(tmp_path, capsys) -> None:
+    from nord_verl.cli import main
+
+    output = tmp_path / "cb.npz"
+    for extra in (["--epsilon", "0.05"], ["--seed", "3"], ["--max-segments", "10"]):
+        assert main(["build-codebook", "--default", "--output", str(output), "--no-progress", *extra]) == 2
+        assert f"{extra[0]} cannot change it" in capsys.readouterr().err
+    assert not output.exists()

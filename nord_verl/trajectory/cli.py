@@ -9,6 +9,9 @@ from pathlib import Path
 
 import numpy as np
 
+# options the shipped recipe fixes, with their defaults; --default refuses any other value
+_RECIPE_FIXED = {"epsilon": None, "seed": 0, "input_reference_point": "rear_axle", "max_segments": 4_000_000, "description": ""}
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.formatter_class = argparse.ArgumentDefaultsHelpFormatter
@@ -19,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="rebuild the codebook shipped in nord_verl/assets from its seeded synthetic recipe "
         "(nord_verl/trajectory/shipped.py); writes the same bytes as the shipped file; "
         "the recipe fixes epsilon, seed and data, so --epsilon/--seed/--input-reference-point/--max-segments/"
-        "--description are ignored",
+        "--description cannot be combined with it",
     )
     source.add_argument(
         "--input",
@@ -33,24 +36,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--epsilon",
         type=float,
-        default=None,
+        default=_RECIPE_FIXED["epsilon"],
         help="disc radius [m], mean corner distance of the final box; default 0.035 for 2048, 0.1 for 512",
     )
-    parser.add_argument("--seed", type=int, default=0, help="seed of the random anchor order")
+    parser.add_argument("--seed", type=int, default=_RECIPE_FIXED["seed"], help="seed of the random anchor order")
     parser.add_argument(
         "--input-reference-point",
         choices=("rear_axle", "center"),
-        default="rear_axle",
+        default=_RECIPE_FIXED["input_reference_point"],
         help="which body point the input poses track; box-centre poses are moved to the rear axle "
         "(NAVSIM's reference point) before clustering",
     )
     parser.add_argument(
         "--max-segments",
         type=int,
-        default=4_000_000,
+        default=_RECIPE_FIXED["max_segments"],
         help="bound memory (~170 bytes per segment) with a seeded uniform subsample of this many 0.5 s segments",
     )
-    parser.add_argument("--description", default="", help="build-data description stored in the codebook metadata")
+    parser.add_argument("--description", default=_RECIPE_FIXED["description"], help="build-data description stored in the codebook metadata")
     parser.add_argument(
         "--output",
         type=Path,
@@ -98,6 +101,10 @@ def main(args: argparse.Namespace) -> int:
     if args.default:
         from nord_verl.trajectory.shipped import SHIPPED_RECIPES, build_shipped
 
+        changed = [f"--{name.replace('_', '-')}" for name, value in _RECIPE_FIXED.items() if getattr(args, name) != value]
+        if changed:
+            print(f"--default rebuilds the shipped recipe; {', '.join(changed)} cannot change it (use --input)", file=sys.stderr)
+            return 2
         if args.vocab_size not in SHIPPED_RECIPES:
             print(f"--vocab-size {args.vocab_size}: shipped sizes are {sorted(SHIPPED_RECIPES)}", file=sys.stderr)
             return 2
