@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 
 import numpy as np
 import pytest
@@ -95,12 +96,14 @@ def test_quick_demo_writes_every_artifact(quick_run):
     config, summary = quick_run
     for name in ("report", "sft_loss", "rl_reward", "group_stats", "pdms", "cameras", "summary"):
         path = summary.artifacts[name]
-        assert path and __import__("os").path.getsize(path) > 0, name
+        assert path and os.path.getsize(path) > 0, name
     record = json.loads(open(summary.artifacts["summary"]).read())
     assert set(record["rl_logs"]) == {"grpo", "dr_grpo"}
     report = open(summary.artifacts["report"]).read()
     for row in ("constant velocity", "expert via codebook", "SFT + GRPO", "SFT + Dr. GRPO"):
         assert f"| {row} |" in report
+    for checkpoint in ("base", "nord", "sft", "grpo", "dr_grpo"):
+        assert os.path.isfile(f"{config.out}/model/{checkpoint}/config.json"), checkpoint
     samples = open(f"{config.out}/data/samples.jsonl").read().splitlines()
     assert len(samples) == 32
     assert (summary.evals["expert"].pdms > 0.9) and (summary.evals["expert via codebook"].pdms > 0.8)

@@ -157,6 +157,12 @@ def make_scorer(items: list[DemoItem], tokenizer, codebook, prompt_config):
     return score_group
 
 
+def _save_checkpoint(model: torch.nn.Module, processor, path: Path) -> None:
+    """A Hugging Face checkpoint (model, tokenizer, processor), loadable like the prepared one."""
+    model.save_pretrained(path)
+    processor.save_pretrained(path)
+
+
 def _mean_abs_change(model: torch.nn.Module, reference: dict[str, torch.Tensor]) -> float:
     total, count = 0.0, 0
     for name, param in model.state_dict().items():
@@ -213,6 +219,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     sampled = {"SFT": evaluate_sampled(policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc="sampled SFT", progress=config.progress)}
     lap("eval_sft")
     sft_state = copy.deepcopy(policy.model.state_dict())
+    _save_checkpoint(policy.model, processor, root / "model" / "sft")
 
     rl_items = split_items(items, "rl")
     rl_prompts = [prompts[i] for i in splits["rl"]]
@@ -226,13 +233,13 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         rl_logs[name] = run_rl(policy, spec, rl_prompts, rl_scorer, config.rl, config.seed, config.progress)
         lap(f"rl_{name}")
         policy_change[name] = _mean_abs_change(policy.model, sft_state)
+        _save_checkpoint(policy.model, processor, root / "model" / name)
         label = f"SFT + {spec.name}"
         evals[label], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc=f"eval {spec.name}", progress=config.progress)
         sampled[label] = evaluate_sampled(
             policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc=f"sampled {spec.name}", progress=config.progress
         )
         lap(f"eval_{name}")
-    policy.model.load_state_dict(sft_state)
     timings["total"] = time.perf_counter() - start
 
     summary = DemoSummary(
