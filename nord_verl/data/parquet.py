@@ -55,7 +55,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
-from nord_verl.data.sample import CAMERAS, DrivingSample, NavsimSceneRef, SampleError
+from nord_verl.data.sample import CAMERAS, DrivingSample, SampleError
 from nord_verl.data.prompt import PromptConfig, SampleTokens, answer_text, build_messages, encode_samples, get_codebook
 
 logger = logging.getLogger(__name__)
@@ -272,9 +272,9 @@ def rl_row(
         what = "NAVSIM scene reference" if sample.benchmark == "navsim" else "WOD-E2E rater feedback"
         raise SampleError(sample.sample_id, "scene", f"is missing; the RL reward needs the {what}")
     if sample.benchmark == "navsim":
-        ref = scene if scene is not None else NavsimSceneRef(scene_token="")
-        ground_truth: Any = ref.scene_token or None
-        extra_info.update(scene_token=ground_truth, scene_store=ref.scene_store, scene_path=ref.scene_path)
+        ref = scene.to_dict() if scene is not None else dict.fromkeys(("scene_token", "scene_store", "scene_path"))
+        ground_truth: Any = ref["scene_token"]
+        extra_info.update(ref)
     else:
         ground_truth = None if scene is None else scene.to_dict()
         extra_info["scenario_cluster"] = sample.scenario_cluster
