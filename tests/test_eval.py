@@ -119,6 +119,40 @@ def test_navsim_best_of_n_needs_n_answers(navsim_dump, tmp_path) -> None:
     assert "No best-of-N row" in navsim_table(summary).markdown()
 
 
+def test_navsim_format_shares_say_which_answers_they_cover(navsim_dump) -> None:
+    """Garbage in every second answer: the first-answer shares do not see it, the best-of-N and
+    all-answer shares do, and Markdown, CSV and JSON carry the same numbers."""
+    import csv
+    import dataclasses
+
+    from nord_verl.eval.dumps import read_generations
+    from nord_verl.eval.scoring import score_samples
+    from nord_verl.eval.tables import navsim_summary, navsim_table
+
+    root, _, _ = navsim_dump
+    _, samples = read_generations(root / "val")
+    samples = [dataclasses.replace(s, texts=[s.texts[0], "go straight", *s.texts[2:]]) for s in samples]
+    scored = score_samples(samples, "navsim", scorer_kwargs={"scene_dir": str(SCENES)}, progress=False)
+    summary = navsim_summary(scored, best_of=6)
+    # 4 scenes x 6 answers; scene 0's first answer has 7 valid tokens (well-formed, not decodable).
+    assert summary["decodable_percent"] == pytest.approx(75.0) and summary["well_formed_percent"] == 100.0
+    assert summary["all_answers"]["answers"] == 24
+    assert summary["all_answers"]["decodable_percent"] == pytest.approx(100 * 19 / 24)
+    assert summary["all_answers"]["well_formed_percent"] == pytest.approx(100 * 20 / 24)
+    assert summary["all_answers"]["traj_tokens_per_answer"] == pytest.approx((7 + 19 * 8) / 24)  # 4 garbage answers hold none
+    assert summary["best_of_n"]["decodable_percent"] == pytest.approx(100 * 19 / 24)
+    assert summary["best_of_n"]["well_formed_percent"] == pytest.approx(100 * 20 / 24)
+
+    table = navsim_table(summary)
+    rows = list(csv.reader(table.csv().splitlines()))
+    assert rows[0][-3:] == ["Decodable %", "Well-formed %", "Tokens/answer"]
+    assert [float(v) for v in rows[1][-3:-1]] == [summary["decodable_percent"], summary["well_formed_percent"]]
+    assert [float(v) for v in rows[2][-3:-1]] == pytest.approx([100 * 19 / 24, 100 * 20 / 24])
+    markdown = table.markdown()
+    assert "| 79.17 | 83.33 | – |" in markdown
+    assert "row over the first answer of each scene" in markdown and "All 24 answers: 79.17 % decodable" in markdown
+
+
 def waymo_labels(speed: float, rng: np.random.Generator) -> dict:
     """Three 4 Hz rater trajectories (t = 0.25 ... 5 s) around a constant-speed straight drive."""
     t = np.arange(1, 21) * 0.25

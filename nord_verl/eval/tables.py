@@ -12,7 +12,8 @@ specs/rfs.md §4), the mean over all frames, and ADE@3 s / 5 s against the top-r
 
 Malformed answers (not exactly N valid TRAJ tokens) count as failures: PDMS, RFS and every
 sub-metric are 0 for them; ADE, which has no failure value, is averaged over the decodable
-answers only, and the share of decodable answers is reported.
+answers only, and the share of decodable answers is reported. Each share says which answers it
+covers: the first answer of each sample, the best-of-N candidates, or every answer.
 """
 
 from __future__ import annotations
@@ -68,7 +69,7 @@ def answers_per_sample(scored: Sequence[ScoredSample]) -> np.ndarray:
 
 
 def token_counts(scored: Sequence[ScoredSample], tokenizer: Any = None, texts: Sequence[Sequence[str]] | None = None):
-    """Generated tokens of each first answer (``[samples]``, incl. the end-of-turn token), or None.
+    """Generated tokens of the first answer of each sample (``[samples]``, incl. the end-of-turn token), or None.
 
     From the dump's ``num_tokens`` when every first answer has one, else by encoding the text
     with ``tokenizer`` (+1 for ``<|im_end|>``), else unknown.
@@ -85,6 +86,17 @@ def _percent(values: np.ndarray) -> float:
     return float(100.0 * values.mean())
 
 
+def _all_answers(scored: Sequence[ScoredSample]) -> dict:
+    """Format shares over every answer of every sample (not only the first)."""
+    results = [r for s in scored for r in s.results]
+    return {
+        "answers": len(results),
+        "decodable_percent": _percent(np.array([r["length"] > 0 for r in results])),
+        "well_formed_percent": _percent(np.array([r["format"] > 0 for r in results])),
+        "traj_tokens_per_answer": float(np.mean([r["num_tokens"] for r in results])),
+    }
+
+
 def navsim_summary(scored: Sequence[ScoredSample], best_of: int = 6, tokens: np.ndarray | None = None) -> dict:
     """Numbers of the NAVSIM table (percent) for the first answer and the best-of-N oracle."""
     counts = answers_per_sample(scored)
@@ -99,6 +111,10 @@ def navsim_summary(scored: Sequence[ScoredSample], best_of: int = 6, tokens: np.
         "well_formed_percent": _percent(well_formed),
         "traj_tokens_per_answer": float(answer_matrix(scored, "num_tokens", 1).mean()),
         "tokens_per_answer": None if tokens is None else float(tokens.mean()),
+        "all_answers": _all_answers(scored),
+        "answers_covered": "decodable_percent, well_formed_percent, traj_tokens_per_answer and tokens_per_answer "
+                           "cover the first answer of each scene; all_answers every answer; best_of_n's "
+                           "percentages the first N answers of each scene",
         "malformed_rule": "an answer without exactly 8 valid TRAJ tokens scores 0 on PDMS and every sub-metric",
     }
     if best_of > 1 and counts.min() >= best_of:
@@ -109,6 +125,8 @@ def navsim_summary(scored: Sequence[ScoredSample], best_of: int = 6, tokens: np.
             "n": best_of,
             **{key: _percent(answer_matrix(scored, key, best_of)[rows, pick]) for key, _ in NAVSIM_COLUMNS},
             "mean_of_n": _percent(pdms.mean(axis=1)),
+            "decodable_percent": _percent(answer_matrix(scored, "length", best_of) > 0),
+            "well_formed_percent": _percent(answer_matrix(scored, "format", best_of) > 0),
         }
     elif best_of > 1:
         summary["best_of_n"] = None
@@ -120,18 +138,26 @@ def navsim_summary(scored: Sequence[ScoredSample], best_of: int = 6, tokens: np.
 
 
 def navsim_table(summary: dict, name: str = "model") -> Table:
-    headers = ["Method", "Scenes"] + [label for _, label in NAVSIM_COLUMNS] + ["Decodable %", "Tokens/answer"]
+    headers = (["Method", "Scenes"] + [label for _, label in NAVSIM_COLUMNS]
+               + ["Decodable %", "Well-formed %", "Tokens/answer"])
     tokens = summary["tokens_per_answer"]
     rows = [[name, summary["scenes"], *(summary["first_answer"][k] for k, _ in NAVSIM_COLUMNS),
-             summary["decodable_percent"], tokens]]
+             summary["decodable_percent"], summary["well_formed_percent"], tokens]]
     best = summary.get("best_of_n")
     if best:
-        rows.append([f"{name}-BoN{best['n']}", summary["scenes"], *(best[k] for k, _ in NAVSIM_COLUMNS), None, None])
+        rows.append([f"{name}-BoN{best['n']}", summary["scenes"], *(best[k] for k, _ in NAVSIM_COLUMNS),
+                     best["decodable_percent"], best["well_formed_percent"], None])
+    everything = summary["all_answers"]
     notes = [
         "PDMS and sub-metrics in %, mean over scenes (NAVSIM v1.1 PDM score).",
         "Malformed answers (not exactly 8 valid TRAJ tokens) count as failures: PDMS and every sub-metric are 0.",
-        f"Well-formed answers (format rule): {summary['well_formed_percent']:.2f} %; "
-        f"TRAJ tokens per answer: {summary['traj_tokens_per_answer']:.2f}.",
+        f"Decodable % (exactly 8 valid TRAJ tokens), Well-formed % (format rule) and Tokens/answer: "
+        f"{name} row over the first answer of each scene"
+        + (f", BoN{best['n']} row over the first {best['n']} answers of each scene" if best else "") + ".",
+        f"All {everything['answers']} answers: {everything['decodable_percent']:.2f} % decodable, "
+        f"{everything['well_formed_percent']:.2f} % well-formed, "
+        f"{everything['traj_tokens_per_answer']:.2f} TRAJ tokens per answer "
+        f"(first answers: {summary['traj_tokens_per_answer']:.2f}).",
     ]
     if best:
         notes.append(f"BoN{best['n']}: per scene the answer with the highest PDMS among its first {best['n']} "
@@ -162,13 +188,17 @@ def waymo_summary(scored: Sequence[ScoredSample], tokens: np.ndarray | None = No
         }
 
     clusters = {name: block(cluster == name) for name in sorted(set(cluster.tolist()))}
+    counts = answers_per_sample(scored)
     return {
         "frames": len(scored),
+        "answers_per_frame": {"min": int(counts.min()), "max": int(counts.max())},
         "clusters": clusters,
         "average_score": float(np.mean([c["rfs"] for c in clusters.values()])),
         "all_frames": block(np.ones(len(scored), dtype=bool)),
         "tokens_per_answer": None if tokens is None else float(tokens.mean()),
         "traj_tokens_per_answer": float(answer_matrix(scored, "num_tokens", 1).mean()),
+        "all_answers": _all_answers(scored),
+        "answers_covered": "every figure but all_answers covers the first answer of each frame",
         "malformed_rule": "an answer without exactly 10 valid TRAJ tokens scores RFS 0; ADE averages decodable answers",
     }
 
@@ -183,13 +213,18 @@ def waymo_table(summary: dict) -> Table:
     rows.append(["All frames", everything["frames"], everything["rfs"], everything["ade_3s"], everything["ade_5s"],
                  everything["decodable_percent"]])
     tokens = summary["tokens_per_answer"]
+    everything = summary["all_answers"]
     notes = [
         "RFS: mean over the frames of each cluster; Average score: unweighted mean over the clusters present.",
         "Malformed answers (not exactly 10 valid TRAJ tokens) count as failures with RFS 0; "
         "ADE is averaged over decodable answers only.",
-        f"Tokens/answer: {'unknown' if tokens is None else f'{tokens:.2f}'}; "
+        "Every column covers the first answer of each frame.",
+        f"Tokens/answer (first answers): {'unknown' if tokens is None else f'{tokens:.2f}'}; "
         f"TRAJ tokens per answer: {summary['traj_tokens_per_answer']:.2f}.",
     ]
+    if everything["answers"] > summary["frames"]:
+        notes.append(f"All {everything['answers']} answers: {everything['decodable_percent']:.2f} % decodable, "
+                     f"{everything['well_formed_percent']:.2f} % well-formed.")
     return Table(headers, rows, notes, digits=3)
 
 
