@@ -5,16 +5,18 @@ from __future__ import annotations
 import argparse
 import json
 import pickle
+import re
 from pathlib import Path
 
 import numpy as np
 import pytest
 import yaml
 
+from nord_verl.cli import main as cli_main
 from nord_verl.data.converters import navsim_cli
 from nord_verl.data.converters.openscene import LogFormatError, SceneFilter, load_log, relative_poses, split_scenes, yaw_from_quaternion
 from nord_verl.data.converters.synthetic import ArcMotion, synthetic_openscene_log, write_openscene_log
-from nord_verl.scenes.metric_cache import read_metric_cache
+from nord_verl.scenes.metric_cache import MetricCacheError, read_metric_cache
 from nord_verl.scenes.safe_pickle import DisallowedPickleError
 from nord_verl.scenes.store import SceneStore
 
@@ -187,8 +189,8 @@ def test_damaged_metric_cache_file(tmp_path, capsys):
     shutil.copytree(CACHE, cache)
     damaged = cache / "synthetic_curve/unknown/17365788e1392f38/metric_cache.pkl"
     damaged.write_bytes(b"\xfd7zXZ\x00 not really")
-    assert navsim_cli.main(_args(tmp_path, metric_cache=cache, no_parquet=True, name="a")) == 1
-    assert f"{damaged}: not an lzma file" in capsys.readouterr().err
+    with pytest.raises(MetricCacheError, match=re.escape(f"{damaged}: not an lzma file")):
+        navsim_cli.main(_args(tmp_path, metric_cache=cache, no_parquet=True, name="a"))
     assert navsim_cli.main(_args(tmp_path, metric_cache=cache, no_parquet=True, name="b", skip_corrupt=True)) == 0
     report = json.loads((tmp_path / "out" / "b" / "report.json").read_text())
     assert report["samples_with_scene"] == 1 and len(report["cache_problems"]) == 1
@@ -209,8 +211,15 @@ def test_log_with_a_disallowed_class_is_refused(tmp_path, capsys):
     bad.write_bytes(pickle.dumps(frames))
     with pytest.raises(DisallowedPickleError, match=r"log_b\.pkl: the pickle references subprocess\.call"):
         load_log(bad)
-    assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True)) == 1
-    assert "subprocess.call, which is not allowed" in capsys.readouterr().err
+    with pytest.raises(DisallowedPickleError, match=r"subprocess\.call, which is not allowed"):
+        navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True))
+    # On the command line the refusal is bad input: one line, exit status 2, as argparse's usage errors.
+    argv = ["convert-navsim", "--logs", str(tmp_path / "navsim_logs"), "--sensors", str(tmp_path / "sensor_blobs"),
+            "--split-yaml", str(tmp_path / "navmini.yaml"), "--out", str(tmp_path / "out"), "--name", "cli",
+            "--workers", "1", "--no-parquet", "--no-progress"]
+    assert cli_main(argv) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nord-verl convert-navsim: error:") and "log_b.pkl" in err[0]
     assert navsim_cli.main(_args(tmp_path, metric_cache=None, no_parquet=True, skip_corrupt=True, name="skip")) == 0
     report = json.loads((tmp_path / "out" / "skip" / "report.json").read_text())
     assert report["skipped"]["unreadable_log"] == 1 and report["samples"] == 6

@@ -6,6 +6,7 @@ import argparse
 import dataclasses
 import json
 import os
+import re
 import struct
 from pathlib import Path
 
@@ -17,6 +18,7 @@ from nord_verl.data.converters.e2ed_frame import CameraName, Intent, decode_e2ed
 from nord_verl.data.converters.synthetic import ArcMotion, camera_jpegs, synthetic_e2ed_frame
 from nord_verl.data.converters.tfrecord import (
     CorruptRecordError,
+    TFRecordError,
     TFRecordStats,
     TruncatedRecordError,
     index_records,
@@ -24,8 +26,9 @@ from nord_verl.data.converters.tfrecord import (
     read_record,
     write_records,
 )
-from nord_verl.data.converters.waymo import future_headings, past_headings
+from nord_verl.cli import main as cli_main
 from nord_verl.data.converters import waymo_cli
+from nord_verl.data.converters.waymo import future_headings, past_headings
 
 
 # ----------------------------------------------------------------------------- CRC-32C
@@ -341,7 +344,8 @@ def test_convert_waymo_end_to_end(tmp_path):
     resumed = json.loads((split / "report.json").read_text())
     assert resumed["chunks_converted_now"] == 0
     assert resumed["samples"] == 8 and resumed["skipped"]["short_history"] == 1 and resumed["samples_with_raters"] == 1
-    assert waymo_cli.main(_args(tfrecords=[str(tmp_path / "in")], out=out, chunk_size=3, keep_fraction=0.5)) == 1
+    with pytest.raises(ValueError, match="an earlier run used other settings"):
+        waymo_cli.main(_args(tfrecords=[str(tmp_path / "in")], out=out, chunk_size=3, keep_fraction=0.5))
 
 
 def test_convert_waymo_damaged_input(tmp_path, capsys):
@@ -352,18 +356,22 @@ def test_convert_waymo_damaged_input(tmp_path, capsys):
     raw[16 + first + 12 + 100] ^= 0xFF  # a payload byte of record 1
     shard.write_bytes(bytes(raw))
     second = 16 + first
-    assert waymo_cli.main(_args(tfrecords=[str(shard)], out=tmp_path / "a")) == 1
-    assert f"{shard}: record at byte offset {second}: payload CRC mismatch" in capsys.readouterr().err
+    with pytest.raises(TFRecordError, match=re.escape(f"{shard}: record at byte offset {second}: payload CRC mismatch")):
+        waymo_cli.main(_args(tfrecords=[str(shard)], out=tmp_path / "a"))
+    # On the command line: one line, exit status 2, as argparse's usage errors.
+    assert cli_main(["convert-waymo", "--tfrecords", str(shard), "--out", str(tmp_path / "a"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("nord-verl convert-waymo: error:") and "payload CRC mismatch" in err[0]
     assert waymo_cli.main(_args(tfrecords=[str(shard)], out=tmp_path / "b", skip_corrupt=True, no_parquet=True)) == 0
     report = json.loads((tmp_path / "b" / "val" / "report.json").read_text())
     assert report["skipped"]["corrupt_record"] == 1 and report["samples"] == 4
 
     plain = tmp_path / "in" / "drive.tfrecord"
     plain.write_bytes(shard.read_bytes()[:-7])  # a truncated plain .tfrecord file
-    assert waymo_cli.main(_args(tfrecords=[str(plain)], out=tmp_path / "c")) == 1
-    assert "cannot tell the split" in capsys.readouterr().err
-    assert waymo_cli.main(_args(tfrecords=[str(plain)], out=tmp_path / "c", split="mine")) == 1
-    assert f"{plain}: record at byte offset" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="cannot tell the split"):
+        waymo_cli.main(_args(tfrecords=[str(plain)], out=tmp_path / "c"))
+    with pytest.raises(TFRecordError, match=re.escape(f"{plain}: record at byte offset")):
+        waymo_cli.main(_args(tfrecords=[str(plain)], out=tmp_path / "c", split="mine"))
     args = _args(tfrecords=[str(plain)], out=tmp_path / "d", split="mine", skip_corrupt=True, no_parquet=True)
     assert waymo_cli.main(args) == 0
     report = json.loads((tmp_path / "d" / "mine" / "report.json").read_text())

@@ -30,8 +30,11 @@ import numpy as np
 import shapely
 
 
-class DisallowedPickleError(pickle.UnpicklingError):
-    """The pickle references a global that is not on the allow-list."""
+class DisallowedPickleError(pickle.UnpicklingError, ValueError):
+    """The pickle references a global that is not on the allow-list.
+
+    Also a ``ValueError``: a file that names a forbidden class is bad input, reported as such
+    by the command line (one line, exit status 2)."""
 
 
 class PickleRecord:

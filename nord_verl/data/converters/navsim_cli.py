@@ -415,11 +415,9 @@ def write_parquet(name: str, out_dir: Path, samples: list[DrivingSample], args: 
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        report = convert(args)
-    except (LogFormatError, DisallowedPickleError, MetricCacheError, FileNotFoundError, ValueError) as e:
-        print(f"convert-navsim: error: {e}", file=sys.stderr)
-        return 1
+    """Bad input raises ValueError / OSError (LogFormatError, MetricCacheError, DisallowedPickleError
+    included), which ``nord-verl`` reports in one line with exit status 2."""
+    report = convert(args)
     skipped = {k: v for k, v in report["skipped"].items() if v}
     line = f"{report['name']}: {report['logs']} logs, {report['scenes']} scenes, {report['samples']} samples"
     if skipped:

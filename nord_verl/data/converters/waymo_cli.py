@@ -23,14 +23,13 @@ import json
 import multiprocessing
 import os
 import re
-import sys
 from collections import Counter
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
 from nord_verl.data.converters.prompt_options import prompt_config
-from nord_verl.data.converters.tfrecord import TFRecordError, TFRecordStats, index_records
+from nord_verl.data.converters.tfrecord import TFRecordStats, index_records
 from nord_verl.data.converters.waymo import ChunkTask, FrameSelection, convert_chunk, counts_path, set_frame_selection
 
 SPLIT_PREFIXES = {"training": "training", "train": "training", "val": "val", "validation": "val", "test": "test"}
@@ -330,11 +329,9 @@ def write_parquet(split: str, split_dir: Path, sample_lines: list[str], args: ar
 
 
 def main(args: argparse.Namespace) -> int:
-    try:
-        reports = convert(args)
-    except (TFRecordError, FileNotFoundError, ValueError) as e:
-        print(f"convert-waymo: error: {e}", file=sys.stderr)
-        return 1
+    """Bad input raises ValueError / OSError (TFRecordError included), which ``nord-verl`` reports
+    in one line with exit status 2."""
+    reports = convert(args)
     for split, report in reports.items():
         skipped = {k: v for k, v in report["skipped"].items() if v}
         print(
