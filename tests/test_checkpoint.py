@@ -262,3 +262,21 @@ def test_verl_model_config_loads_the_prepared_checkpoint(tied) -> None:
     assert len(model_config.tokenizer) == info.tokenizer_size
     assert model_config.processor is not None
     assert model_config.hf_config.text_config.vocab_size == info.embedding_rows
+
+
+def test_progress_is_one_bar(tied, tmp_path, capfd) -> None:
+    """transformers' "Loading weights" / "Writing model shards" bars do not nest inside ours,
+    and its progress-bar switch is left as it was."""
+    from transformers.utils import logging as hf_logging
+
+    base, _, _ = tied
+    assert hf_logging.is_progress_bar_enabled()
+    prepare_checkpoint(base, tmp_path / "out", vocab_size=VOCAB, progress=True)
+    err = capfd.readouterr().err
+    assert "prepare-checkpoint" in err and "5/5" in err
+    assert "Writing model shards" not in err and "Loading weights" not in err
+    assert hf_logging.is_progress_bar_enabled()
+    from transformers import AutoModelForImageTextToText
+
+    AutoModelForImageTextToText.from_pretrained(tmp_path / "out")  # transformers' bars are back
+    assert "Loading weights" in capfd.readouterr().err

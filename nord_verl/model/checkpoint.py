@@ -18,6 +18,7 @@ reward worker can refuse a checkpoint built for another codebook.
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -199,10 +200,8 @@ def prepare_checkpoint(
     (:class:`nord_verl.data.prompt.PromptConfig`), so SFT, RL and evaluation see the same images.
     """
     from tqdm import tqdm
-    from transformers import AutoModelForImageTextToText, AutoProcessor
 
     from nord_verl.data.prompt import PromptConfig
-    from nord_verl.rewards.manager import CHECKPOINT_HASH_KEY
 
     base, out = Path(base), Path(out)
     if not (base / "config.json").is_file():
@@ -213,14 +212,41 @@ def prepare_checkpoint(
     min_pixels = prompt_defaults.min_pixels if min_pixels is None else int(min_pixels)
     max_pixels = prompt_defaults.max_pixels if max_pixels is None else int(max_pixels)
 
-    steps = tqdm(total=5, desc="prepare-checkpoint", disable=not progress)
+    with _transformers_progress_bars_off(), tqdm(total=5, desc="prepare-checkpoint", disable=not progress) as steps:
+        return _prepare(base, out, vocab_size, codebook_path, seed, min_pixels, max_pixels, steps)
+
+
+@contextlib.contextmanager
+def _transformers_progress_bars_off():
+    """transformers' own bars ("Loading weights", "Writing model shards") would nest inside ours."""
+    from transformers.utils import logging as hf_logging
+
+    enabled = hf_logging.is_progress_bar_enabled()
+    hf_logging.disable_progress_bar()
+    try:
+        yield
+    finally:
+        if enabled:
+            hf_logging.enable_progress_bar()
+
+
+def _prepare(base: Path, out: Path, vocab_size: int, codebook_path: str | Path | None, seed: int, min_pixels: int,
+             max_pixels: int, steps: Any) -> CheckpointInfo:
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from nord_verl.rewards.manager import CHECKPOINT_HASH_KEY
+
+    steps.set_postfix_str("processor")
     codebook = _load_codebook(vocab_size, codebook_path)
     processor = AutoProcessor.from_pretrained(base)
     tokenizer = processor.tokenizer
     steps.update()
 
+    steps.set_postfix_str("loading model")
     model = AutoModelForImageTextToText.from_pretrained(base, dtype="auto")
     steps.update()
+
+    steps.set_postfix_str("TRAJ rows")
 
     real_rows = len(tokenizer)
     input_embeddings = model.get_input_embeddings()
@@ -261,13 +287,14 @@ def prepare_checkpoint(
     setattr(model.config, CONFIG_KEY, asdict(info))
     setattr(model.config, CHECKPOINT_HASH_KEY, info.codebook_hash)
     out.mkdir(parents=True, exist_ok=True)
+    steps.set_postfix_str("writing model")
     model.save_pretrained(out)
     steps.update()
 
+    steps.set_postfix_str("writing processor")
     processor.save_pretrained(out)
     (out / INFO_FILENAME).write_text(json.dumps({**asdict(info), "base_model": str(base)}, indent=2) + "\n")
     steps.update()
-    steps.close()
     return info
 
 
