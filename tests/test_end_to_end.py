@@ -399,19 +399,19 @@ def test_converters_refuse_a_bad_codebook_before_converting(tmp_path, capsys):
     shard.parent.mkdir()
     write_records(shard, [encode_e2ed_frame(synthetic_e2ed_frame(f"{0:032x}", 40, RATED_MOTION))])
     waymo = ("convert-waymo", "--tfrecords", shard.parent, "--out", tmp_path / "waymo", "--workers", 1, "--no-progress")
-    assert run_cli(*waymo, "--codebook", tmp_path / "absent.npz") == 1
+    assert run_cli(*waymo, "--codebook", tmp_path / "absent.npz") == 2
     assert f"--codebook {tmp_path / 'absent.npz'}: trajectory codebook" in capsys.readouterr().err
-    assert run_cli(*waymo, "--vocab-size", 1000) == 1
+    assert run_cli(*waymo, "--vocab-size", 1000) == 2
     assert "--vocab-size 1000: shipped codebooks have vocab_size (512, 2048)" in capsys.readouterr().err
     assert not (tmp_path / "waymo").exists()  # nothing converted
     (tmp_path / "clusters.json").write_text("{1")
-    assert run_cli(*waymo, "--scenario-clusters", tmp_path / "clusters.json") == 1
+    assert run_cli(*waymo, "--scenario-clusters", tmp_path / "clusters.json") == 2
     assert f"--scenario-clusters {tmp_path / 'clusters.json'}: not valid JSON" in capsys.readouterr().err
 
     (tmp_path / "logs").mkdir()
     navsim = ("convert-navsim", "--logs", tmp_path / "logs", "--sensors", tmp_path, "--split-yaml", tmp_path / "absent.yaml",
               "--out", tmp_path / "navsim", "--no-progress")
-    assert run_cli(*navsim, "--vocab-size", 1000) == 1
+    assert run_cli(*navsim, "--vocab-size", 1000) == 2
     assert "--vocab-size 1000: shipped codebooks" in capsys.readouterr().err
 
 
@@ -427,16 +427,16 @@ def test_convert_navsim_input_errors_name_the_file_and_the_field(tmp_path, capsy
         ("frame_interval: 0", "SceneFilter: num_history_frames >= 1, num_future_frames >= 0 and frame_interval >= 1 needed"),
     ):
         (tmp_path / "split.yaml").write_text(text + "\n")
-        assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml") == 1
+        assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml") == 2
         assert f"error: {tmp_path / 'split.yaml'}: {message}" in capsys.readouterr().err
     (tmp_path / "split.yaml").write_text("log_names: [log_a]\n")
-    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "absent") == 1
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "absent") == 2
     assert f"--metric-cache {tmp_path / 'absent'}: folder not found" in capsys.readouterr().err
     assert not (tmp_path / "out" / "split" / "parts").exists()  # refused before any log was converted
-    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--scene-store-ref", "scenes.store") == 1
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--scene-store-ref", "scenes.store") == 2
     assert "--scene-store-ref scenes.store: give an absolute path" in capsys.readouterr().err
     (tmp_path / "empty_cache").mkdir()
-    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "empty_cache") == 1
+    assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", tmp_path / "empty_cache") == 2
     assert f"--metric-cache {tmp_path / 'empty_cache'}: no metric_cache.pkl files" in capsys.readouterr().err
     if METRIC_CACHE.is_dir():  # a cache of other scenes: converted (SFT only), with a warning
         assert run_cli(*command, "--split-yaml", tmp_path / "split.yaml", "--metric-cache", METRIC_CACHE, "--name", "other") == 0
