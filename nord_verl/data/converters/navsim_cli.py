@@ -18,10 +18,8 @@ settings skips finished logs and chunks.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import hashlib
 import json
-import multiprocessing
 import os
 import shutil
 import sys
@@ -40,14 +38,20 @@ from nord_verl.data.converters.openscene import (
     scene_to_sample,
     split_scenes,
 )
-from nord_verl.data.converters.prompt_options import prompt_config
+from nord_verl.data.converters.common import (
+    add_output_arguments,
+    check_positive,
+    check_settings,
+    prompt_config,
+    worker_pool,
+    write_atomic,
+)
 from nord_verl.data.sample import DrivingSample, NavsimSceneRef
 from nord_verl.scenes.metric_cache import MetricCacheError, metric_cache_paths, read_metric_cache
 from nord_verl.scenes.scene import SceneFormatError
 from nord_verl.scenes.safe_pickle import DisallowedPickleError
 from nord_verl.scenes.store import SceneStore, SceneStoreError, SceneStoreWriter, merge_scene_stores
 
-SETTINGS_FILE = "convert_settings.json"
 STORE_NAME = "scenes.store"
 
 
@@ -66,7 +70,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--out", required=True, type=Path, help="output folder; results go to OUT/<name>/")
     parser.add_argument("--name", default=None, help="output sub-folder and split name (default: the YAML file name, e.g. navtrain)")
-    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="worker processes (default: CPUs - 1)")
     parser.add_argument("--past-frames", type=int, default=3, help="2 Hz past poses per sample (NoRD: 3 = 1.5 s; default 3)")
     parser.add_argument("--future-frames", type=int, default=8, help="2 Hz future poses per sample (NoRD: 8 = 4 s; default 8)")
     parser.add_argument(
@@ -90,14 +93,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the --paper-sets split and balancing (default 0)")
     parser.add_argument("--no-parquet", action="store_true", help="only write samples.jsonl and the scene store")
-    parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
-    parser.add_argument(
-        "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
-        help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
-    )
-    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
-    parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_output_arguments(parser)
 
 
 # ----------------------------------------------------------------------------- logs -> samples
@@ -175,10 +171,7 @@ def _copy_images(sample: DrivingSample, out_dir: Path) -> DrivingSample:
 
 
 def _write_json_atomic(path: Path, value) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(value))
-    os.replace(tmp, path)
+    write_atomic(path, json.dumps(value).encode())
 
 
 # ----------------------------------------------------------------------------- metric cache -> store
@@ -212,44 +205,19 @@ def _problems_path(part_path: str) -> Path:
     return Path(part_path + ".problems.json")
 
 
-@contextlib.contextmanager
-def _pool(workers: int, tasks: int, initializer=None, initargs=()):
-    """A process pool, or None (work in this process, after running the initializer) for one worker or task."""
-    if workers <= 1 or tasks <= 1:
-        if initializer is not None:
-            initializer(*initargs)
-        yield None
-        return
-    with multiprocessing.get_context("fork").Pool(min(workers, tasks), initializer, initargs) as pool:
-        yield pool
-
-
 def _run(function, tasks, workers: int, desc: str, progress: bool, unit: str, weight=lambda task: 1, initializer=None, initargs=()):
     bar = tqdm(total=sum(weight(t) for t in tasks), desc=desc, unit=unit, disable=not progress)
-    with _pool(workers, len(tasks), initializer, initargs) as pool:
+    with worker_pool(workers, len(tasks), initializer, initargs) as pool:
         for task, result in zip(tasks, pool.imap(function, tasks) if pool else map(function, tasks)):
             bar.update(weight(task))
             yield result
     bar.close()
 
 
-def _check_settings(out_dir: Path, settings: dict) -> None:
-    path = out_dir / SETTINGS_FILE
-    if path.is_file() and json.loads(path.read_text()) != settings:
-        raise ValueError(
-            f"{path}: an earlier run used other settings {json.loads(path.read_text())}; this run uses {settings}. "
-            "Use a new --out folder or --name, or delete the old one."
-        )
-    out_dir.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(settings, indent=1))
-
-
 def convert(args: argparse.Namespace) -> dict:
     """Run the conversion; returns the report."""
-    for flag, value in (("--workers", args.workers), ("--cache-chunk-size", args.cache_chunk_size), ("--shard-size", args.shard_size),
-                        ("--future-frames", args.future_frames)):
-        if value < 1:
-            raise ValueError(f"{flag} must be >= 1, got {value}")
+    check_positive(workers=args.workers, cache_chunk_size=args.cache_chunk_size, shard_size=args.shard_size,
+                   future_frames=args.future_frames)
     if args.past_frames < 0:
         raise ValueError(f"--past-frames must be >= 0, got {args.past_frames}")
     if not args.no_parquet:
@@ -269,7 +237,7 @@ def convert(args: argparse.Namespace) -> dict:
             f"--scene-store-ref {args.scene_store_ref}: give an absolute path; the reward workers resolve it "
             "in their own working directory"
         )
-    _check_settings(
+    check_settings(
         out_dir,
         {
             "split_yaml": str(args.split_yaml.resolve()),
@@ -277,6 +245,7 @@ def convert(args: argparse.Namespace) -> dict:
             "future_frames": args.future_frames,
             "copy_images": args.copy_images,
         },
+        hint="Use a new --out folder or --name, or delete the old one.",
     )
     if args.past_frames > scene_filter.num_history_frames - 1 or args.future_frames > scene_filter.num_future_frames:
         raise ValueError(

@@ -17,24 +17,26 @@ are skipped when the command is run again with the same settings.
 from __future__ import annotations
 
 import argparse
-import contextlib
 import glob
 import json
-import multiprocessing
-import os
 import re
 from collections import Counter
 from pathlib import Path
 
 from tqdm.auto import tqdm
 
-from nord_verl.data.converters.prompt_options import prompt_config
+from nord_verl.data.converters.common import (
+    add_output_arguments,
+    check_positive,
+    check_settings,
+    prompt_config,
+    worker_pool,
+)
 from nord_verl.data.converters.tfrecord import TFRecordStats, index_records
 from nord_verl.data.converters.waymo import ChunkTask, FrameSelection, convert_chunk, counts_path, set_frame_selection
 
 SPLIT_PREFIXES = {"training": "training", "train": "training", "val": "val", "validation": "val", "test": "test"}
 SHARD_PATTERN = re.compile(r"\.tfrecord(-\d{5}-of-\d{5})?$")
-SETTINGS_FILE = "convert_settings.json"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -48,7 +50,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--split", default="auto",
         help="split name for all inputs, or 'auto' (default): from the shard name prefix training_ / val_ / test_",
     )
-    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="worker processes (default: CPUs - 1)")
     parser.add_argument("--chunk-size", type=int, default=64, help="records per work unit / resume unit (default 64)")
     parser.add_argument(
         "--keep-fraction", type=float, default=1.0,
@@ -82,14 +83,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--seed", type=int, default=0, help="seed of the --paper-sets splits (default 0)")
     parser.add_argument("--no-parquet", action="store_true", help="only extract images and samples.jsonl")
-    parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
-    parser.add_argument(
-        "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
-        help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
-    )
-    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
-    parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
-    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+    add_output_arguments(parser)
 
 
 def expand_inputs(patterns: list[str]) -> list[Path]:
@@ -167,36 +161,10 @@ def load_frame_list(path: Path | None) -> frozenset[str] | None:
     return frozenset(names)
 
 
-def _check_settings(split_dir: Path, settings: dict) -> None:
-    path = split_dir / SETTINGS_FILE
-    if path.is_file():
-        previous = json.loads(path.read_text())
-        if previous != settings:
-            raise ValueError(
-                f"{path}: an earlier run used other settings {previous}; this run uses {settings}. "
-                "Use a new --out folder or delete the old one."
-            )
-    split_dir.mkdir(parents=True, exist_ok=True)
-    path.write_text(json.dumps(settings, indent=1))
-
-
-@contextlib.contextmanager
-def _pool(workers: int, tasks: int, selection: FrameSelection):
-    """A process pool, or None (work in this process) for one worker or one task."""
-    if workers <= 1 or tasks <= 1:
-        set_frame_selection(selection)
-        yield None
-        return
-    with multiprocessing.get_context("fork").Pool(min(workers, tasks), set_frame_selection, (selection,)) as pool:
-        yield pool
-
-
 def check_args(args: argparse.Namespace) -> None:
     if not 0.0 <= args.keep_fraction <= 1.0:
         raise ValueError(f"--keep-fraction must be in [0, 1], got {args.keep_fraction}")
-    for flag, value in (("--workers", args.workers), ("--chunk-size", args.chunk_size), ("--shard-size", args.shard_size)):
-        if value < 1:
-            raise ValueError(f"{flag} must be >= 1, got {value}")
+    check_positive(workers=args.workers, chunk_size=args.chunk_size, shard_size=args.shard_size)
     if args.min_past_poses < 0:
         raise ValueError(f"--min-past-poses must be >= 0, got {args.min_past_poses}")
     if not args.no_parquet:
@@ -228,7 +196,7 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
             "scenario_clusters": str(args.scenario_clusters) if args.scenario_clusters else None,
             "frames": str(args.frames) if args.frames else None,
         }
-        _check_settings(split_dir, settings)
+        check_settings(split_dir, settings)
         stats = TFRecordStats()
         tasks: list[ChunkTask] = []
         for path in tqdm(split_files, desc=f"index {split}", unit="file", disable=not progress):
@@ -250,7 +218,7 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
         bar = tqdm(total=sum(len(t.locations) for t in todo), desc=f"convert {split}", unit="frame", disable=not progress)
         samples_now = 0
-        with _pool(args.workers, len(todo), FrameSelection(clusters, only_frames)) as pool:
+        with worker_pool(args.workers, len(todo), set_frame_selection, (FrameSelection(clusters, only_frames),)) as pool:
             for result in pool.imap_unordered(convert_chunk, todo) if pool else map(convert_chunk, todo):
                 samples_now += result.samples
                 bar.update(result.frames + result.counts["corrupt_record"])

@@ -1,0 +1,91 @@
+"""What `convert-navsim` and `convert-waymo` share: output options, the prompt settings checked
+before any work starts, the resume-settings file, the worker pool, atomic writes."""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import multiprocessing
+import os
+import tempfile
+from collections.abc import Callable, Iterator
+from multiprocessing.pool import Pool
+from pathlib import Path
+
+from nord_verl.data.prompt import PromptConfig, get_codebook
+
+SETTINGS_FILE = "convert_settings.json"
+
+
+def add_output_arguments(parser: argparse.ArgumentParser) -> None:
+    """The options of both converters for workers, parquet shards, images, the codebook and progress."""
+    parser.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2) - 1), help="worker processes (default: CPUs - 1)")
+    parser.add_argument("--shard-size", type=int, default=2048, help="rows per parquet shard (default 2048)")
+    parser.add_argument(
+        "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
+        help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
+    )
+    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
+    parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def prompt_config(args: argparse.Namespace) -> PromptConfig:
+    """The :class:`PromptConfig` of ``--vocab-size`` / ``--codebook``, with its codebook loaded.
+
+    Raises ``ValueError`` naming the flag when the codebook cannot be loaded, so that a typo
+    fails at start-up instead of after hours of conversion.
+    """
+    flag = f"--codebook {args.codebook}" if args.codebook else f"--vocab-size {args.vocab_size}"
+    try:
+        config = PromptConfig(vocab_size=args.vocab_size, codebook_path=str(args.codebook) if args.codebook else None)
+        get_codebook(config)
+    except (OSError, ValueError, KeyError) as error:
+        raise ValueError(f"{flag}: {error}") from None
+    return config
+
+
+def check_positive(**flags: int) -> None:
+    """Raise ``ValueError`` naming the first option (``shard_size=`` -> ``--shard-size``) below 1."""
+    for name, value in flags.items():
+        if value < 1:
+            raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {value}")
+
+
+def check_settings(out_dir: Path, settings: dict, hint: str = "Use a new --out folder or delete the old one.") -> None:
+    """Refuse to resume in ``out_dir`` with other settings than the run that started it; record them."""
+    path = out_dir / SETTINGS_FILE
+    if path.is_file():
+        previous = json.loads(path.read_text())
+        if previous != settings:
+            raise ValueError(f"{path}: an earlier run used other settings {previous}; this run uses {settings}. {hint}")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(settings, indent=1))
+
+
+@contextlib.contextmanager
+def worker_pool(workers: int, tasks: int, initializer: Callable | None = None, initargs: tuple = ()) -> Iterator[Pool | None]:
+    """A fork process pool of ``min(workers, tasks)`` processes, or None for one worker or one task
+    (the caller then works in this process, after the initializer has run here)."""
+    if workers <= 1 or tasks <= 1:
+        if initializer is not None:
+            initializer(*initargs)
+        yield None
+        return
+    with multiprocessing.get_context("fork").Pool(min(workers, tasks), initializer, initargs) as pool:
+        yield pool
+
+
+def write_atomic(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` through a temporary file and a rename: a resumed run never sees half a file."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as handle:
+            handle.write(data)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
