@@ -153,6 +153,22 @@ def test_navsim_format_shares_say_which_answers_they_cover(navsim_dump) -> None:
     assert "row over the first answer of each scene" in markdown and "All 24 answers: 79.17 % decodable" in markdown
 
 
+def test_navsim_warns_when_dumped_rewards_differ(navsim_dump, tmp_path, capsys) -> None:
+    from nord_verl.eval import navsim_cli
+
+    root, _, _ = navsim_dump
+    (dump,) = (root / "val").glob("*.jsonl")
+    lines = [json.loads(line) for line in dump.read_text().splitlines()]
+    lines[3]["score"] += 0.5
+    changed = tmp_path / "160.jsonl"
+    changed.write_text("".join(json.dumps(line) + "\n" for line in lines))
+    args = cli_args(navsim_cli, [str(changed), "--scene-dir", str(SCENES), "--best-of", "1", "--no-progress"])
+    assert navsim_cli.main(args) == 0
+    out = capsys.readouterr().out
+    assert "warning: 1 of 24 dumped rewards differ from the recomputed ones (max 0.5)" in out
+    assert f"wrote {tmp_path / '160_eval' / 'navsim_eval.json'}" in out
+
+
 def waymo_labels(speed: float, rng: np.random.Generator) -> dict:
     """Three 4 Hz rater trajectories (t = 0.25 ... 5 s) around a constant-speed straight drive."""
     t = np.arange(1, 21) * 0.25

@@ -97,3 +97,14 @@ def write_outputs(out: Path, prefix: str, table, per_sample, summary: dict) -> l
     paths[2].write_text(per_sample.csv())
     paths[3].write_text(json.dumps(summary, indent=1) + "\n")
     return paths
+
+
+def print_results(table, info: dict, paths: list[Path], cause: str) -> None:
+    """The table, a warning when verl's dumped rewards differ from the recomputed ones, the files written."""
+    print(table.markdown())
+    mismatch = info["dumped_vs_recomputed_reward"]
+    if mismatch and mismatch["over_1e-6"]:
+        print(f"warning: {mismatch['over_1e-6']} of {mismatch['answers']} dumped rewards differ from the recomputed "
+              f"ones (max {mismatch['max_abs_diff']:.3g}): {cause}")
+    for path in paths:
+        print(f"wrote {path}")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from nord_verl.eval.common import add_common_arguments, load_tokenizer, run_eval, write_outputs
+from nord_verl.eval.common import add_common_arguments, load_tokenizer, print_results, run_eval, write_outputs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,11 +28,5 @@ def main(args: argparse.Namespace) -> int:
     table = navsim_table(summary, args.name)
     keys = ("score", "format", "length", "pdm_score", "nc", "dac", "ddc", "ttc", "ep", "comfort")
     paths = write_outputs(run.out, "navsim", table, per_sample_rows(scored, keys, args.best_of), summary)
-    print(table.markdown())
-    mismatch = info["dumped_vs_recomputed_reward"]
-    if mismatch and mismatch["over_1e-6"]:
-        print(f"warning: {mismatch['over_1e-6']} of {mismatch['answers']} dumped rewards differ from the recomputed "
-              f"ones (max {mismatch['max_abs_diff']:.3g}): different codebook or scenes?")
-    for path in paths:
-        print(f"wrote {path}")
+    print_results(table, info, paths, cause="different codebook or scenes?")
     return 0

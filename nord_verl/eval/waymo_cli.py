@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from nord_verl.eval.common import add_common_arguments, load_tokenizer, run_eval, write_outputs
+from nord_verl.eval.common import add_common_arguments, load_tokenizer, print_results, run_eval, write_outputs
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -25,11 +25,5 @@ def main(args: argparse.Namespace) -> int:
     for row, sample in zip(per_sample.rows, scored):
         row.insert(1, sample.extra_info.get("scenario_cluster") or "unknown")
     paths = write_outputs(run.out, "waymo", table, per_sample, summary)
-    print(table.markdown())
-    mismatch = info["dumped_vs_recomputed_reward"]
-    if mismatch and mismatch["over_1e-6"]:
-        print(f"warning: {mismatch['over_1e-6']} of {mismatch['answers']} dumped rewards differ from the recomputed "
-              f"ones (max {mismatch['max_abs_diff']:.3g}): different codebook?")
-    for path in paths:
-        print(f"wrote {path}")
+    print_results(table, info, paths, cause="different codebook?")
     return 0
