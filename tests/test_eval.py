@@ -250,8 +250,17 @@ def test_dump_errors_name_file_and_line(tmp_path: Path) -> None:
     good = tmp_path / "good.jsonl"
     good.write_text('{"id": "nowhere", "text": "x"}\n')
     _, samples = read_generations(good)
+    rows = [{"data_source": "navsim", "ground_truth": "t", "extra_info": {"sample_id": "s"}}]
     with pytest.raises(LookupError, match="'nowhere' matches no --data row"):
-        attach_references(samples, [{"data_source": "navsim", "ground_truth": "t", "extra_info": {"sample_id": "s"}}])
+        attach_references(samples, rows)
+    with pytest.raises(ValueError, match="'nowhere' matches no --data row"):  # bad input: nord-verl exits with 2
+        attach_references(samples, rows)
+    bad.write_text('{"id": "a", "texts": "TRAJ_0001 TRAJ_0002"}\n')  # one string, not a list of answers
+    with pytest.raises(ValueError, match=r"bad\.jsonl:1: 'texts' must be a list of answers, got str"):
+        read_generations(bad)
+    bad.write_text('[1, 2]\n')
+    with pytest.raises(ValueError, match=r"bad\.jsonl:1: expected a JSON object, got list"):
+        read_generations(bad)
     with pytest.raises(FileNotFoundError, match=r"no '<step>\.jsonl' dumps"):
         read_generations(tmp_path)
 

@@ -15,14 +15,14 @@ from __future__ import annotations
 
 import hashlib
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from tqdm.auto import tqdm
 
-DUMP_NAME = re.compile(r"^(\d+)\.jsonl$")
+from nord_verl.eval.dumps import canonical, dump_files, read_jsonl, uid_parts
+
 SCENE_KEYS = ("auto", "gts", "input")
 
 
@@ -40,17 +40,6 @@ class RolloutTable:
         return int(self.step.shape[0])
 
 
-def dump_files(directory: str | Path) -> list[tuple[int, Path]]:
-    """``(step, path)`` of every ``{step}.jsonl`` in ``directory``, by step."""
-    directory = Path(directory)
-    if not directory.is_dir():
-        raise FileNotFoundError(f"{directory}: not a directory (expected verl's trainer.rollout_data_dir)")
-    found = sorted((int(m.group(1)), p) for p in directory.iterdir() if (m := DUMP_NAME.match(p.name)))
-    if not found:
-        raise FileNotFoundError(f"{directory}: no '<step>.jsonl' dumps (set trainer.rollout_data_dir in the run)")
-    return found
-
-
 def _scene_name(record: dict, scene_key: str) -> str:
     gts = record.get("gts")
     if scene_key == "gts" or (scene_key == "auto" and gts is not None):
@@ -64,14 +53,6 @@ def _scene_name(record: dict, scene_key: str) -> str:
     return "sha1:" + hashlib.sha1(text.encode()).hexdigest()[:16]
 
 
-def _session_of(uid: str) -> tuple[str, str, int]:
-    """``(prompt uuid, session key, output index)`` of a V1 key ``{uuid}_{session}_{index}``."""
-    parts = uid.rsplit("_", 2)
-    if len(parts) == 3 and parts[1].isdigit() and parts[2].isdigit():
-        return parts[0], f"{parts[0]}_{parts[1]}", int(parts[2])
-    return uid, uid, 0
-
-
 def read_rollouts(
     directory: str | Path,
     field: str = "score",
@@ -82,7 +63,7 @@ def read_rollouts(
     """All responses of the dumps in ``directory`` (optionally only steps in ``[lo, hi]``)."""
     if scene_key not in SCENE_KEYS:
         raise ValueError(f"scene_key must be one of {SCENE_KEYS}, got {scene_key!r}")
-    files = dump_files(directory)
+    files = dump_files(directory, config_key="trainer.rollout_data_dir")
     if steps is not None:
         files = [(s, p) for s, p in files if steps[0] <= s <= steps[1]]
         if not files:
@@ -92,33 +73,26 @@ def read_rollouts(
     scene_ids: dict[str, int] = {}
     for step, path in tqdm(files, desc="reading dumps", disable=not progress):
         last_output: dict[str, tuple[int, int]] = {}  # session -> (output index, row)
-        step_rows: list[tuple[str, str, float]] = []
-        with path.open() as handle:
-            for line_no, line in enumerate(handle, 1):
-                if not line.strip():
-                    continue
-                try:
-                    record = json.loads(line)
-                except json.JSONDecodeError as err:
-                    raise ValueError(f"{path}:{line_no}: not JSON ({err.msg})") from None
-                if field not in record:
-                    raise ValueError(f"{path}:{line_no}: no field {field!r} (fields: {sorted(record)})")
-                value = record[field]
-                if isinstance(value, bool) or not isinstance(value, (int, float)):
-                    raise ValueError(f"{path}:{line_no}: field {field!r} = {value!r} is not a number")
-                if "uid" in record:
-                    prompt, session, index = _session_of(str(record["uid"]))
-                else:
-                    prompt = "legacy:" + json.dumps([record.get("input"), record.get("gts")], sort_keys=True)
-                    session, index = f"{prompt}#{line_no}", 0
-                row = len(step_rows)
-                previous = last_output.get(session)
-                if previous is not None and previous[0] >= index:
-                    continue
-                if previous is not None:
-                    step_rows[previous[1]] = None  # an earlier output of the same session
-                last_output[session] = (index, row)
-                step_rows.append((prompt, _scene_name(record, scene_key), float(value)))
+        step_rows: list[tuple[str, str, float] | None] = []
+        for line_no, record in read_jsonl(path):
+            if field not in record:
+                raise ValueError(f"{path}:{line_no}: no field {field!r} (fields: {sorted(record)})")
+            value = record[field]
+            if isinstance(value, bool) or not isinstance(value, (int, float)):
+                raise ValueError(f"{path}:{line_no}: field {field!r} = {value!r} is not a number")
+            if "uid" in record:
+                prompt, session, index = uid_parts(str(record["uid"]))
+            else:
+                prompt = "legacy:" + canonical([record.get("input"), record.get("gts")])
+                session, index = f"{prompt}#{line_no}", 0
+            row = len(step_rows)
+            previous = last_output.get(session)
+            if previous is not None and previous[0] >= index:
+                continue
+            if previous is not None:
+                step_rows[previous[1]] = None  # an earlier output of the same session
+            last_output[session] = (index, row)
+            step_rows.append((prompt, _scene_name(record, scene_key), float(value)))
         for entry in step_rows:
             if entry is None:
                 continue

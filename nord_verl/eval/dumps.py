@@ -18,12 +18,16 @@ from __future__ import annotations
 
 import json
 import re
-from collections.abc import Iterable, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 DUMP_NAME = re.compile(r"^(\d+)\.jsonl$")
+
+
+class UnmatchedSampleError(LookupError, ValueError):
+    """A dumped sample that matches no ``--data`` row (a ``ValueError`` too: it is bad input)."""
 
 
 @dataclass
@@ -51,6 +55,45 @@ def _jsonable(value: Any) -> Any:
     raise TypeError(f"cannot use a {type(value).__name__} as a key")
 
 
+def dump_files(directory: str | Path, config_key: str = "trainer.validation_data_dir") -> list[tuple[int, Path]]:
+    """``(step, path)`` of every ``<step>.jsonl`` that verl wrote to ``directory``, by step.
+
+    ``config_key`` names the verl option that makes the dumps, for the error messages.
+    """
+    directory = Path(directory)
+    if not directory.is_dir():
+        raise FileNotFoundError(f"{directory}: not a directory (expected verl's {config_key})")
+    found = sorted((int(m.group(1)), p) for p in directory.iterdir() if (m := DUMP_NAME.match(p.name)))
+    if not found:
+        raise FileNotFoundError(f"{directory}: no '<step>.jsonl' dumps (set {config_key} in the run)")
+    return found
+
+
+def read_jsonl(file: Path) -> Iterator[tuple[int, dict[str, Any]]]:
+    """``(line number, object)`` of every non-blank line; a line that is not a JSON object raises
+    ``ValueError`` naming ``file:line``."""
+    with file.open() as handle:
+        for line_no, line in enumerate(handle, 1):
+            if not line.strip():
+                continue
+            try:
+                record = json.loads(line)
+            except json.JSONDecodeError as err:
+                raise ValueError(f"{file}:{line_no}: not JSON ({err.msg})") from None
+            if not isinstance(record, dict):
+                raise ValueError(f"{file}:{line_no}: expected a JSON object, got {type(record).__name__}")
+            yield line_no, record
+
+
+def uid_parts(uid: str) -> tuple[str, str, int]:
+    """``(prompt uuid, session key, output index)`` of verl's V1 key ``{uuid}_{session}_{index}``;
+    another string is a prompt of its own with one output."""
+    parts = uid.rsplit("_", 2)
+    if len(parts) == 3 and parts[1].isdigit() and parts[2].isdigit():
+        return parts[0], f"{parts[0]}_{parts[1]}", int(parts[2])
+    return uid, uid, 0
+
+
 def dump_file(path: str | Path, step: int | None = None) -> Path:
     """``path`` itself, or the ``<step>.jsonl`` in a dump directory (default: the latest step)."""
     path = Path(path)
@@ -58,9 +101,7 @@ def dump_file(path: str | Path, step: int | None = None) -> Path:
         return path
     if not path.is_dir():
         raise FileNotFoundError(f"{path}: no such file or directory")
-    dumps = sorted((int(m.group(1)), p) for p in path.iterdir() if (m := DUMP_NAME.match(p.name)))
-    if not dumps:
-        raise FileNotFoundError(f"{path}: no '<step>.jsonl' dumps (trainer.validation_data_dir of a verl run)")
+    dumps = dump_files(path)
     if step is None:
         return dumps[-1][1]
     chosen = [p for s, p in dumps if s == step]
@@ -72,8 +113,7 @@ def dump_file(path: str | Path, step: int | None = None) -> Path:
 def _verl_key(record: Mapping[str, Any]) -> str:
     uid = record.get("uid")
     if uid is not None:
-        parts = str(uid).rsplit("_", 2)
-        return parts[0] if len(parts) == 3 else str(uid)
+        return uid_parts(str(uid))[0]
     return canonical([record.get("input"), record.get("gts")])
 
 
@@ -85,54 +125,47 @@ def read_generations(path: str | Path, step: int | None = None) -> tuple[Path, l
     """The dump file read and its samples, in first-appearance order."""
     file = dump_file(path, step)
     samples: dict[str, Generation] = {}
-    with file.open() as handle:
-        for line_no, line in enumerate(handle, 1):
-            if not line.strip():
+    for line_no, record in read_jsonl(file):
+        where = f"{file}:{line_no}"
+        if "output" in record:
+            key, texts = _verl_key(record), [record["output"]]
+            tokens: list = [None]
+            scores = [_number_or_none(record.get("score"))]
+            ground_truth, extra_info, data_source = record.get("gts"), None, record.get("data_source")
+        elif "id" in record and ("text" in record or "texts" in record):
+            key = str(record["id"])
+            if "text" not in record and not isinstance(record["texts"], list):
+                raise ValueError(f"{where}: 'texts' must be a list of answers, got {type(record['texts']).__name__}")
+            texts = [record["text"]] if "text" in record else list(record["texts"])
+            tokens = record.get("num_tokens")
+            tokens = [None] * len(texts) if tokens is None else ([tokens] if "text" in record else list(tokens))
+            if len(tokens) != len(texts):
+                raise ValueError(f"{where}: {len(tokens)} num_tokens for {len(texts)} texts")
+            scores = [None] * len(texts)
+            ground_truth, extra_info = record.get("ground_truth"), record.get("extra_info")
+            data_source = record.get("data_source")
+        else:
+            raise ValueError(
+                f"{where}: neither a verl dump line (input, output, gts, score) nor an "
+                f"{{id, text}} / {{id, texts}} line; fields: {sorted(record)}"
+            )
+        bad = [t for t in texts if not isinstance(t, str)]
+        if bad:
+            raise ValueError(f"{where}: answer text must be a string, got {bad[0]!r}")
+        sample = samples.get(key)
+        if sample is None:
+            sample = samples[key] = Generation(key=key, source=where)
+        sample.texts.extend(texts)
+        sample.num_tokens.extend(tokens)
+        sample.dumped_score.extend(scores)
+        for name, value in (("ground_truth", ground_truth), ("extra_info", extra_info), ("data_source", data_source)):
+            if value is None:
                 continue
-            where = f"{file}:{line_no}"
-            try:
-                record = json.loads(line)
-            except json.JSONDecodeError as err:
-                raise ValueError(f"{where}: not JSON ({err.msg})") from None
-            if not isinstance(record, dict):
-                raise ValueError(f"{where}: expected a JSON object, got {type(record).__name__}")
-            if "output" in record:
-                key, texts = _verl_key(record), [record["output"]]
-                tokens: list = [None]
-                scores = [_number_or_none(record.get("score"))]
-                ground_truth, extra_info, data_source = record.get("gts"), None, record.get("data_source")
-            elif "id" in record and ("text" in record or "texts" in record):
-                key = str(record["id"])
-                texts = [record["text"]] if "text" in record else list(record["texts"])
-                tokens = record.get("num_tokens")
-                tokens = [None] * len(texts) if tokens is None else ([tokens] if "text" in record else list(tokens))
-                if len(tokens) != len(texts):
-                    raise ValueError(f"{where}: {len(tokens)} num_tokens for {len(texts)} texts")
-                scores = [None] * len(texts)
-                ground_truth, extra_info = record.get("ground_truth"), record.get("extra_info")
-                data_source = record.get("data_source")
-            else:
-                raise ValueError(
-                    f"{where}: neither a verl dump line (input, output, gts, score) nor an "
-                    f"{{id, text}} / {{id, texts}} line; fields: {sorted(record)}"
-                )
-            bad = [t for t in texts if not isinstance(t, str)]
-            if bad:
-                raise ValueError(f"{where}: answer text must be a string, got {bad[0]!r}")
-            sample = samples.get(key)
-            if sample is None:
-                sample = samples[key] = Generation(key=key, source=where)
-            sample.texts.extend(texts)
-            sample.num_tokens.extend(tokens)
-            sample.dumped_score.extend(scores)
-            for name, value in (("ground_truth", ground_truth), ("extra_info", extra_info), ("data_source", data_source)):
-                if value is None:
-                    continue
-                current = getattr(sample, name)
-                if current is None:
-                    setattr(sample, name, value)
-                elif canonical(current) != canonical(value):
-                    raise ValueError(f"{where}: sample {key!r} has two different {name} values")
+            current = getattr(sample, name)
+            if current is None:
+                setattr(sample, name, value)
+            elif canonical(current) != canonical(value):
+                raise ValueError(f"{where}: sample {key!r} has two different {name} values")
     if not samples:
         raise ValueError(f"{file}: the dump holds no answers")
     return file, list(samples.values())
@@ -185,7 +218,7 @@ def attach_references(samples: list[Generation], rows: list[dict[str, Any]]) -> 
         if row is None and sample.ground_truth is not None:
             row = by_truth.get(canonical(sample.ground_truth))
         if row is None:
-            raise LookupError(
+            raise UnmatchedSampleError(
                 f"{sample.source}: sample {sample.key!r} matches no --data row (by extra_info.sample_id or by ground truth)"
             )
         sample.ground_truth = row["ground_truth"] if sample.ground_truth is None else sample.ground_truth
