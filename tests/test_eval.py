@@ -289,6 +289,22 @@ def test_generate_vllm_help_without_vllm() -> None:
     assert "0.01" in out
 
 
+def test_generate_vllm_resume_drops_a_cut_off_line(tmp_path: Path, capsys) -> None:
+    from nord_verl.eval.generate_vllm import resume_ids
+
+    out = tmp_path / "answers.jsonl"
+    assert resume_ids(out, 1) == set()
+    whole = json.dumps({"id": "a", "texts": ["TRAJ_0001"], "num_tokens": [2]}) + "\n"
+    out.write_text(whole + '{"id": "b", "texts": ["TRAJ_00')  # killed while writing line 2
+    assert resume_ids(out, 1) == {"a"}
+    assert out.read_text() == whole and "dropping an incomplete last line" in capsys.readouterr().out
+    with pytest.raises(ValueError, match=r"answers\.jsonl:1: 1 answers, this run asks --n 6"):
+        resume_ids(out, 6)
+    out.write_text('{"text": "x"}\n')
+    with pytest.raises(ValueError, match=r"answers\.jsonl:1: not a generate_vllm line"):
+        resume_ids(out, 1)
+
+
 def test_generate_vllm_prompts_match_verls_dataset(tmp_path: Path) -> None:
     """The vLLM prompt text equals what verl's agent loop templates from NordDrivingDataset's
     raw_prompt, and the images arrive resized within the row's pixel limits."""

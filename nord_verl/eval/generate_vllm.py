@@ -95,11 +95,29 @@ def build_request(processor: Any, row: dict[str, Any], parquet_file: Path) -> di
     return {"prompt": text, "multi_modal_data": {"image": images}}
 
 
-def _done_ids(out: Path) -> set[str]:
+def resume_ids(out: Path, n: int) -> set[str]:
+    """Ids already answered in ``out``. A last line cut off by an interrupted run is removed (its
+    sample is generated again), so appended lines stay valid JSONL; lines with another number of
+    answers than ``n`` are refused, since one file would then mix two settings."""
+    from nord_verl.eval.dumps import read_jsonl
+
     if not out.exists():
         return set()
-    with out.open() as handle:
-        return {json.loads(line)["id"] for line in handle if line.strip()}
+    data = out.read_bytes()
+    complete = data.rfind(b"\n") + 1
+    if complete < len(data):
+        print(f"{out}: dropping an incomplete last line ({len(data) - complete} bytes) of an interrupted run")
+        with out.open("r+b") as handle:
+            handle.truncate(complete)
+    done = set()
+    for line_no, record in read_jsonl(out):
+        if "id" not in record or not isinstance(record.get("texts"), list):
+            raise ValueError(f"{out}:{line_no}: not a generate_vllm line (id, texts, ...); use another --out")
+        if len(record["texts"]) != n:
+            raise ValueError(f"{out}:{line_no}: {len(record['texts'])} answers, this run asks --n {n}; "
+                             "use another --out")
+        done.add(str(record["id"]))
+    return done
 
 
 def main(args: argparse.Namespace) -> int:
@@ -116,7 +134,7 @@ def main(args: argparse.Namespace) -> int:
 
     info = read_checkpoint_info(args.model)
     out = Path(args.out)
-    done = _done_ids(out)
+    done = resume_ids(out, args.n)
     rows = list(iter_rows(data_files(args.data)))
     rows = rows[: args.limit] if args.limit is not None else rows
     todo = [(f, r) for f, r in rows if str(r["extra_info"].get("sample_id")) not in done]
