@@ -114,3 +114,28 @@ def test_damage_is_detected(tmp_path, json_scenes):
         SceneStore(tmp_path / "x.json")
     with pytest.raises(FileNotFoundError, match="scene store not found"):
         SceneStore(tmp_path / "missing.store")
+
+
+def _store_with_index(path: Path, index: bytes) -> Path:
+    """A file with a valid magic and footer around ``index`` (no records)."""
+    from nord_verl.scenes.store import FOOTER, MAGIC
+
+    path.write_bytes(MAGIC + index + FOOTER.pack(len(MAGIC), len(index), MAGIC))
+    return path
+
+
+def test_damaged_index_is_named_and_the_file_closed(tmp_path):
+    good = {"format": "nord scene store v1", "compression": "zlib", "tokens": [], "offsets": [], "lengths": [],
+            "crc32": []}
+    assert len(SceneStore(_store_with_index(tmp_path / "ok.store", json.dumps(good).encode()))) == 0
+    cases = [
+        (b"[1, 2]", "a JSON list, not an object"),
+        (json.dumps({k: v for k, v in good.items() if k != "lengths"}).encode(), "no list 'lengths'"),
+        (json.dumps({**good, "crc32": None}).encode(), "no list 'crc32'"),
+    ]
+    fds_before = len(os.listdir("/proc/self/fd"))
+    for i, (index, message) in enumerate(cases):
+        path = _store_with_index(tmp_path / f"bad{i}.store", index)
+        with pytest.raises(SceneStoreError, match=f"bad{i}.store: damaged index \\({message}"):
+            SceneStore(path)
+    assert len(os.listdir("/proc/self/fd")) == fds_before  # a refused file is not left open

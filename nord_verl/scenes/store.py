@@ -34,6 +34,7 @@ MAGIC = b"NORDSS01"
 STORE_FORMAT = "nord scene store v1"
 FOOTER = struct.Struct("<QQ8s")
 COMPRESSIONS = ("zlib", "none")
+INDEX_LISTS = ("tokens", "offsets", "lengths", "crc32")  # one entry per record, in file order
 DEFAULT_CACHE_SIZE = 512  # decoded scenes kept per store and process
 
 
@@ -54,8 +55,12 @@ class SceneStore:
             self._fd = os.open(self.path, os.O_RDONLY | getattr(os, "O_BINARY", 0))
         except FileNotFoundError:
             raise FileNotFoundError(f"{self.path}: scene store not found") from None
-        self._stat = os.fstat(self._fd)
-        self._read_index()
+        try:
+            self._stat = os.fstat(self._fd)
+            self._read_index()
+        except BaseException:
+            os.close(self._fd)
+            raise
         self._cache: OrderedDict[str, Scene] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -97,12 +102,17 @@ class SceneStore:
             index = json.loads(self._pread(index_length, index_offset).decode("utf-8"))
         except (UnicodeDecodeError, json.JSONDecodeError) as e:
             raise SceneStoreError(f"{self.path}: damaged index ({e})") from None
+        if not isinstance(index, dict):
+            raise SceneStoreError(f"{self.path}: damaged index (a JSON {type(index).__name__}, not an object)")
         if index.get("format") != STORE_FORMAT:
             raise SceneStoreError(f"{self.path}: index format {index.get('format')!r}, expected {STORE_FORMAT!r}")
         if index.get("compression") not in COMPRESSIONS:
             raise SceneStoreError(f"{self.path}: unknown compression {index.get('compression')!r}")
         self.compression: str = index["compression"]
-        tokens, offsets, lengths, crcs = index["tokens"], index["offsets"], index["lengths"], index["crc32"]
+        missing = [key for key in INDEX_LISTS if not isinstance(index.get(key), list)]
+        if missing:
+            raise SceneStoreError(f"{self.path}: damaged index (no list {missing[0]!r})")
+        tokens, offsets, lengths, crcs = (index[key] for key in INDEX_LISTS)
         if not len(tokens) == len(offsets) == len(lengths) == len(crcs):
             raise SceneStoreError(f"{self.path}: index lists of unequal length")
         self._tokens: list[str] = tokens
