@@ -29,6 +29,7 @@ import numpy as np
 
 from nord_verl.data.sample import CAMERAS, DrivingSample, command_from_navsim
 from nord_verl.scenes.safe_pickle import DisallowedPickleError, safe_load
+from nord_verl.trajectory import se2
 
 CAMERA_FOR_SLOT = dict(zip(CAMERAS, ("CAM_L0", "CAM_F0", "CAM_R0")))  # sample slot -> OpenScene camera
 FRAME_KEYS = (
@@ -160,13 +161,9 @@ def global_poses(frames: Sequence[Mapping[str, Any]]) -> np.ndarray:
 
 
 def relative_poses(origin: np.ndarray, poses: np.ndarray) -> np.ndarray:
-    """``poses  # [T, 3]`` in the frame of ``origin  # [3]`` (NAVSIM ``convert_absolute_to_relative_se2_array``)."""
-    theta = -origin[2]
-    rotation = np.array([[np.cos(theta), -np.sin(theta)], [np.sin(theta), np.cos(theta)]])
-    relative = poses - origin[None, :]
-    relative[:, :2] = relative[:, :2] @ rotation.T
-    relative[:, 2] = np.arctan2(np.sin(relative[:, 2]), np.cos(relative[:, 2]))
-    return relative
+    """``poses  # [T, 3]`` in the frame of ``origin  # [3]``, what NAVSIM's
+    ``convert_absolute_to_relative_se2_array`` computes (up to rounding; heading wrapped to [-pi, pi))."""
+    return se2.relative(origin, poses)
 
 
 def split_scenes(frames: Sequence[Mapping[str, Any]], scene_filter: SceneFilter) -> list[tuple[str, list[Mapping[str, Any]]]]:
