@@ -161,8 +161,12 @@ def test_two_runs_are_compared(tmp_path: Path) -> None:
         assert comparison[label]["mean_reward"] == own["evolution"]["mean_group_mean"]
         assert set(comparison[label]["tertile_mean_delta"]) == {"low", "medium", "high"}
     assert (out / "comparison.png").read_bytes()[:4] == b"\x89PNG"
-    with pytest.raises(SystemExit, match="2 names for 1"):
+    with pytest.raises(ValueError, match="2 names for 1"):  # bad input: nord-verl exits with status 2
         cli.main(cli_args(cli, [str(tmp_path / "grpo" / "rollouts"), "--label", "a", "b"]))
+    with pytest.raises(ValueError, match="must differ"):
+        cli.main(cli_args(cli, [str(tmp_path / "grpo" / "rollouts")] * 2))
+    with pytest.raises(ValueError, match="LO must be below HI"):
+        cli.main(cli_args(cli, [str(tmp_path / "grpo" / "rollouts"), "--range", "1", "0"]))
 
 
 def test_bad_input_is_named(tmp_path: Path) -> None:

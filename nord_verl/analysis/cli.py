@@ -127,13 +127,13 @@ def main(args: argparse.Namespace) -> int:
 
     value_range = (float(args.range[0]), float(args.range[1]))
     if not value_range[0] < value_range[1]:
-        raise SystemExit(f"--range {args.range}: LO must be below HI")
+        raise ValueError(f"--range {args.range}: LO must be below HI")
     runs = [Path(d) for d in args.rollout_dirs]
     labels = args.label or [run.resolve().name for run in runs]
     if len(labels) != len(runs):
-        raise SystemExit(f"--label: {len(labels)} names for {len(runs)} ROLLOUT_DIRs")
+        raise ValueError(f"--label: {len(labels)} names for {len(runs)} ROLLOUT_DIRs")
     if len(set(labels)) != len(labels):
-        raise SystemExit(f"run names must differ, got {labels}; pass --label")
+        raise ValueError(f"run names must differ, got {labels}; pass --label")
     several = len(runs) > 1
     out = Path(args.out) if args.out else runs[0] / ("difficulty_comparison" if several else "difficulty")
     written, summaries = [], {}
