@@ -196,6 +196,34 @@ def test_damaged_metric_cache_file(tmp_path, capsys):
     assert report["samples_with_scene"] == 1 and len(report["cache_problems"]) == 1
 
 
+@pytest.mark.skipif(not CACHE.is_dir(), reason=f"reference data not found at {DATA}")
+def test_rerun_after_a_cache_file_changed_rebuilds_the_store(tmp_path):
+    import os
+    import shutil
+
+    _make_dataset(tmp_path)
+    cache = tmp_path / "metric_cache"
+    shutil.copytree(CACHE, cache)
+    args = _args(tmp_path, metric_cache=cache, no_parquet=True)
+    assert navsim_cli.main(args) == 0
+    store = tmp_path / "out" / "navmini" / "scenes.store"
+    token = CACHE_TOKENS["log_a"][1]
+    before = SceneStore(store).get(token)
+    stamp = store.stat().st_mtime_ns
+    assert navsim_cli.main(args) == 0  # nothing changed: the store is kept
+    assert store.stat().st_mtime_ns == stamp
+
+    # The cache of the same token is replaced (another NAVSIM run): its scene is converted again.
+    (changed,) = cache.glob(f"*/unknown/{token}/metric_cache.pkl")
+    other = next(p for p in sorted(CACHE.glob("*/unknown/*/metric_cache.pkl")) if p.parent.name != token)
+    shutil.copyfile(other, changed)
+    os.utime(changed, ns=(stamp + 10**9, stamp + 10**9))
+    assert navsim_cli.main(args) == 0
+    after = SceneStore(store).get(token)
+    assert after.token == token
+    assert after.ego.x == read_metric_cache(other).ego.x != before.ego.x
+
+
 class _Evil:
     def __reduce__(self):
         import subprocess

@@ -5,6 +5,7 @@ Output under ``OUT/<name>/`` (``name``: ``--name``, else the split YAML's file n
     parts/<log>.json          samples and counts of one log (resume unit)
     scene_store.parts/*.store scenes of a chunk of metric-cache files (resume unit)
     scenes.store              the scene store the PDM reward reads (extra_info["scene_store"])
+    scenes.store.parts.json   the parts the store was merged from
     samples.jsonl             all samples (DrivingSample.to_dict per line), with scene references
     samples_without_scene.txt tokens of samples whose scene is not in the metric cache
     sft-*.parquet             SFT rows (all samples; or sft_train / sft_val with --paper-sets)
@@ -12,7 +13,8 @@ Output under ``OUT/<name>/`` (``name``: ``--name``, else the split YAML's file n
     report.json               counts: logs, scenes, samples, skipped by reason, matching
 
 Logs and cache chunks are converted in parallel (``--workers``); a rerun with the same
-settings skips finished logs and chunks.
+settings skips finished logs and chunks. A chunk is named by its cache files' paths, sizes and
+modification times, so a cache file replaced since is converted again and the store remerged.
 """
 
 from __future__ import annotations
@@ -318,21 +320,25 @@ def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, o
             file=sys.stderr,
         )
     store_path = out_dir / STORE_NAME
-    if _store_tokens(store_path) != needed:
-        parts_dir = out_dir / "scene_store.parts"
-        chunks = [needed[i : i + args.cache_chunk_size] for i in range(0, len(needed), args.cache_chunk_size)]
-        tasks = [
-            StoreTask(
-                tuple(str(paths[t]) for t in chunk),
-                str(parts_dir / f"{hashlib.sha1(' '.join(chunk).encode()).hexdigest()[:16]}.store"),
-                args.skip_corrupt,
-            )
-            for chunk in chunks
-        ]
-        todo = [t for t in tasks if not Path(t.part_path).is_file()]
-        list(_run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)))
+    parts_dir = out_dir / "scene_store.parts"
+    chunks = [needed[i : i + args.cache_chunk_size] for i in range(0, len(needed), args.cache_chunk_size)]
+    tasks = [
+        StoreTask(
+            tuple(str(paths[t]) for t in chunk),
+            str(parts_dir / f"{_files_fingerprint([paths[t] for t in chunk])}.store"),
+            args.skip_corrupt,
+        )
+        for chunk in chunks
+    ]
+    todo = [t for t in tasks if not Path(t.part_path).is_file()]
+    list(_run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)))
+    # The store is merged again whenever its parts change: other tokens, or a cache file that was replaced.
+    merged_from = store_path.with_name(store_path.name + ".parts.json")
+    part_names = [Path(t.part_path).name for t in tasks]
+    if _store_tokens(store_path) is None or not merged_from.is_file() or json.loads(merged_from.read_text()) != part_names:
         merge_scene_stores(store_path, [t.part_path for t in tasks])
-        report["cache_problems"] = [p for t in tasks for p in json.loads(_problems_path(t.part_path).read_text())["problems"]]
+        merged_from.write_text(json.dumps(part_names))
+    report["cache_problems"] = [p for t in tasks for p in json.loads(_problems_path(t.part_path).read_text())["problems"]]
     in_store = set(_store_tokens(store_path) or ())
     without = [t for t in tokens if t not in in_store]
     reference = args.scene_store_ref or str(store_path.resolve())
@@ -347,6 +353,15 @@ def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, o
         replace(s, scene=NavsimSceneRef(scene_token=s.sample_id, scene_store=reference)) if s.sample_id in in_store else s
         for s in samples
     ]
+
+
+def _files_fingerprint(paths: list[Path]) -> str:
+    """A short hash of the files' paths, sizes and modification times: a replaced cache file changes it."""
+    digest = hashlib.sha1()
+    for path in paths:
+        stat = path.stat()
+        digest.update(f"{path}\0{stat.st_size}\0{stat.st_mtime_ns}\n".encode())
+    return digest.hexdigest()[:16]
 
 
 def _store_tokens(path: Path) -> list[str] | None:
