@@ -83,6 +83,15 @@ def test_scene_filter_yaml_and_scene_windows(tmp_path):
     assert [t for t, _ in split_scenes(logs["log_b"], scene_filter)] == [logs["log_b"][s + 3]["token"] for s in (0, 2)]
 
 
+def test_scene_filter_frame_interval_defaults_to_the_scene_length(tmp_path):
+    """NAVSIM's SceneFilter: frame_interval None (absent or null) means non-overlapping scenes."""
+    for text in ("num_history_frames: 4\nnum_future_frames: 10\n", "num_future_frames: 10\nframe_interval: null\n"):
+        (tmp_path / "split.yaml").write_text(text)
+        assert SceneFilter.from_yaml(tmp_path / "split.yaml").frame_interval == 14
+    assert SceneFilter(num_history_frames=2, num_future_frames=8).frame_interval == 10
+    assert SceneFilter(frame_interval=1).frame_interval == 1
+
+
 def test_quaternion_yaw_and_relative_poses():
     yaw = np.array([-3.1, -1.0, 0.0, 0.5, 3.0])
     q = np.stack([np.cos(yaw / 2), np.zeros(5), np.zeros(5), np.sin(yaw / 2)], axis=-1)

@@ -55,13 +55,15 @@ class SceneFilter:
 
     num_history_frames: int = 4
     num_future_frames: int = 10
-    frame_interval: int = 1
+    frame_interval: int | None = None  # frames between scene starts; None: num_frames, as NAVSIM
     has_route: bool = True
     max_scenes: int | None = None
     log_names: tuple[str, ...] | None = None
     tokens: frozenset[str] | None = None
 
     def __post_init__(self) -> None:
+        if self.frame_interval is None:
+            object.__setattr__(self, "frame_interval", self.num_frames)
         if self.num_history_frames < 1 or self.num_future_frames < 0 or self.frame_interval < 1:
             raise ValueError(
                 f"SceneFilter: num_history_frames >= 1, num_future_frames >= 0 and frame_interval >= 1 needed, got "
@@ -110,7 +112,7 @@ class SceneFilter:
         fields = dict(
             num_history_frames=integer("num_history_frames", 4),
             num_future_frames=integer("num_future_frames", 10),
-            frame_interval=integer("frame_interval", 1),
+            frame_interval=integer("frame_interval", None),
             has_route=has_route,
             max_scenes=integer("max_scenes", None),
             log_names=None if values.get("log_names") is None else tuple(str(n) for n in values["log_names"]),
