@@ -1,5 +1,6 @@
 """What `convert-navsim` and `convert-waymo` share: output options, the prompt settings checked
-before any work starts, the resume-settings file, the worker pool, atomic writes."""
+before any work starts, the resume-settings file, the worker pool with its progress bar, atomic
+writes."""
 
 from __future__ import annotations
 
@@ -9,9 +10,12 @@ import json
 import multiprocessing
 import os
 import tempfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from multiprocessing.pool import Pool
 from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
 
 from nord_verl.data.prompt import PromptConfig, get_codebook
 
@@ -75,6 +79,33 @@ def worker_pool(workers: int, tasks: int, initializer: Callable | None = None, i
         return
     with multiprocessing.get_context("fork").Pool(min(workers, tasks), initializer, initargs) as pool:
         yield pool
+
+
+def run_tasks(
+    function: Callable[[Any], Any],
+    tasks: Sequence[Any],
+    workers: int,
+    desc: str,
+    unit: str,
+    progress: bool = True,
+    weight: Callable[[Any], int] = lambda task: 1,
+    initializer: Callable | None = None,
+    initargs: tuple = (),
+    running_total: tuple[str, Callable[[Any], int]] | None = None,
+) -> Iterator[Any]:
+    """``function(task)`` for every task, in task order, on a :func:`worker_pool`, with a progress
+    bar of ``weight(task)`` units per task; ``running_total = (name, count)`` shows the sum of
+    ``count(result)`` so far next to the bar."""
+    bar = tqdm(total=sum(weight(t) for t in tasks), desc=desc, unit=unit, disable=not progress)
+    total = 0
+    with worker_pool(workers, len(tasks), initializer, initargs) as pool:
+        for task, result in zip(tasks, pool.imap(function, tasks) if pool else map(function, tasks)):
+            bar.update(weight(task))
+            if running_total is not None:
+                total += running_total[1](result)
+                bar.set_postfix({running_total[0]: total})
+            yield result
+    bar.close()
 
 
 def write_atomic(path: Path, data: bytes) -> None:

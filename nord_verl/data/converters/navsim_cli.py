@@ -29,8 +29,6 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from tqdm.auto import tqdm
-
 from nord_verl.data.converters.openscene import (
     CAMERA_FOR_SLOT,
     LogFormatError,
@@ -45,7 +43,7 @@ from nord_verl.data.converters.common import (
     check_positive,
     check_settings,
     prompt_config,
-    worker_pool,
+    run_tasks,
     write_atomic,
 )
 from nord_verl.data.sample import DrivingSample, NavsimSceneRef
@@ -207,15 +205,6 @@ def _problems_path(part_path: str) -> Path:
     return Path(part_path + ".problems.json")
 
 
-def _run(function, tasks, workers: int, desc: str, progress: bool, unit: str, weight=lambda task: 1, initializer=None, initargs=()):
-    bar = tqdm(total=sum(weight(t) for t in tasks), desc=desc, unit=unit, disable=not progress)
-    with worker_pool(workers, len(tasks), initializer, initargs) as pool:
-        for task, result in zip(tasks, pool.imap(function, tasks) if pool else map(function, tasks)):
-            bar.update(weight(task))
-            yield result
-    bar.close()
-
-
 def convert(args: argparse.Namespace) -> dict:
     """Run the conversion; returns the report."""
     check_positive(workers=args.workers, cache_chunk_size=args.cache_chunk_size, shard_size=args.shard_size,
@@ -269,7 +258,8 @@ def convert(args: argparse.Namespace) -> dict:
         for p in logs
     ]
     todo = [t for t in tasks if not Path(t.part_path).is_file()]
-    list(_run(convert_log, todo, args.workers, f"logs {name}", progress, "log", initializer=set_scene_filter, initargs=(scene_filter,)))
+    list(run_tasks(convert_log, todo, args.workers, f"logs {name}", "log", progress, initializer=set_scene_filter,
+                   initargs=(scene_filter,), running_total=("samples", lambda part: len(part["samples"]))))
 
     counts: Counter = Counter()
     problems: list[str] = []
@@ -331,7 +321,7 @@ def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, o
         for chunk in chunks
     ]
     todo = [t for t in tasks if not Path(t.part_path).is_file()]
-    list(_run(build_store_part, todo, args.workers, "metric cache", progress, "scene", weight=lambda t: len(t.paths)))
+    list(run_tasks(build_store_part, todo, args.workers, "metric cache", "scene", progress, weight=lambda t: len(t.paths)))
     # The store is merged again whenever its parts change: other tokens, or a cache file that was replaced.
     merged_from = store_path.with_name(store_path.name + ".parts.json")
     part_names = [Path(t.part_path).name for t in tasks]

@@ -30,7 +30,7 @@ from nord_verl.data.converters.common import (
     check_positive,
     check_settings,
     prompt_config,
-    worker_pool,
+    run_tasks,
 )
 from nord_verl.data.converters.tfrecord import TFRecordStats, index_records
 from nord_verl.data.converters.waymo import ChunkTask, FrameSelection, convert_chunk, counts_path, set_frame_selection
@@ -216,14 +216,10 @@ def convert(args: argparse.Namespace) -> dict[str, dict]:
                     )
                 )
         todo = [t for t in tasks if not Path(t.part_path).is_file()]
-        bar = tqdm(total=sum(len(t.locations) for t in todo), desc=f"convert {split}", unit="frame", disable=not progress)
-        samples_now = 0
-        with worker_pool(args.workers, len(todo), set_frame_selection, (FrameSelection(clusters, only_frames),)) as pool:
-            for result in pool.imap_unordered(convert_chunk, todo) if pool else map(convert_chunk, todo):
-                samples_now += result.samples
-                bar.update(result.frames + result.counts["corrupt_record"])
-                bar.set_postfix(samples=samples_now)
-        bar.close()
+        list(run_tasks(convert_chunk, todo, args.workers, f"convert {split}", "frame", progress,
+                       weight=lambda task: len(task.locations), initializer=set_frame_selection,
+                       initargs=(FrameSelection(clusters, only_frames),),
+                       running_total=("samples", lambda result: result.samples)))
 
         counts: Counter = Counter()
         problems: list[str] = list(stats.problems)
