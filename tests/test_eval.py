@@ -234,6 +234,25 @@ def test_waymo_table_per_cluster(tmp_path: Path) -> None:
     assert "| cut_in | 3 |" in table and "Average score (3 clusters)" in table
 
 
+def test_waymo_figures_cover_first_answers_and_notes_count_all() -> None:
+    from nord_verl.eval.scoring import ScoredSample
+    from nord_verl.eval.tables import waymo_summary, waymo_table
+
+    def answer(rfs: float, decodable: bool) -> dict:
+        return {"rfs": rfs, "length": 0.25 * decodable, "format": 0.25 * decodable, "num_tokens": 10 * decodable,
+                "ade_3s": 1.0 if decodable else 0.0, "ade_5s": 2.0 if decodable else 0.0}
+
+    scored = [ScoredSample(f"f{i}", [answer(8.0, True), answer(0.0, False)], {"scenario_cluster": "Cut_ins"},
+                           [None, None], [None, None]) for i in range(3)]
+    summary = waymo_summary(scored)
+    assert summary["answers_per_frame"] == {"min": 2, "max": 2}
+    assert summary["all_frames"]["decodable_percent"] == 100.0 and summary["all_frames"]["rfs"] == 8.0
+    assert summary["all_answers"]["answers"] == 6 and summary["all_answers"]["decodable_percent"] == 50.0
+    markdown = waymo_table(summary).markdown()
+    assert "Every column covers the first answer of each frame." in markdown
+    assert "All 6 answers: 50.00 % decodable, 50.00 % well-formed." in markdown
+
+
 def test_dump_errors_name_file_and_line(tmp_path: Path) -> None:
     from nord_verl.eval.dumps import attach_references, read_generations
 
