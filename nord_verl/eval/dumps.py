@@ -12,6 +12,9 @@ Accepted JSONL lines (a file, or a directory of verl's ``<step>.jsonl`` dumps):
 
 Samples are matched to their RL / evaluation parquet rows (``--data``) by ``id`` =
 ``extra_info.sample_id``, or by the ground truth itself (NAVSIM: the scene token).
+
+:func:`dump_files`, :func:`read_jsonl` and :func:`uid_parts` also read the rollout dumps of
+``nord-verl analyze-difficulty`` (:mod:`nord_verl.analysis.rollouts`).
 """
 
 from __future__ import annotations
