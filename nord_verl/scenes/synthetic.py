@@ -5,6 +5,8 @@ then moved by a random rigid transform to UTM-like global coordinates, as the sc
 asks (specs/scene_schema.md §1). Families:
 
 * ``cruise``: straight two-way road, free lane (oncoming traffic on the other lane);
+  every road scene may also hold pedestrians and static objects (cones, barriers, generic
+  objects) beside the ego lane;
 * ``follow``: a moving or braking lead vehicle in the ego lane;
 * ``stopped_lead``: a stopped vehicle ahead, the expert stops behind it;
 * ``curve_left`` / ``curve_right``: the road bends (clothoid-arc-clothoid);
@@ -225,6 +227,26 @@ def _pedestrians(rng: np.random.Generator, side_path: Path2D, count: int, first_
     return users
 
 
+STATIC_SIZES: dict[str, tuple[float, float, float]] = {
+    # type: (length, width, height) [m]
+    "traffic_cone": (0.4, 0.4, 0.8),
+    "barrier": (2.0, 0.5, 1.0),
+    "generic_object": (0.8, 0.8, 0.8),
+}
+
+
+def _roadside_objects(rng: np.random.Generator, side_path: Path2D, count: int, first_token: int) -> list:
+    """Static objects on the shoulder along ``side_path`` (never in the ego lane)."""
+    users = []
+    for i in range(count):
+        kind = str(rng.choice(list(STATIC_SIZES)))
+        length, width, height = STATIC_SIZES[kind]
+        pose = side_path.at(np.array([rng.uniform(side_path.s[0] + 45.0, side_path.s[-1] - 40.0)]))[0]
+        box = np.array([pose[0], pose[1], pose[2], length, width])
+        users.append(RoadUser(f"{first_token + i:04d}", kind, [box.copy() for _ in range(NUM_FRAMES)], np.zeros(2), height))
+    return users
+
+
 def _build_road_scene(family: str, rng: np.random.Generator, cfg: WorldConfig, v0: float) -> LocalScene:
     """cruise / follow / stopped_lead / curve_* : one two-way road, the ego lane is the route."""
     t = np.arange(NUM_FRAMES) * DT
@@ -246,6 +268,7 @@ def _build_road_scene(family: str, rng: np.random.Generator, cfg: WorldConfig, v
     scene = LocalScene(family, COMMAND_OF_FAMILY[family], route, cfg.behind, polygons, ["11"], speed_limit=speed_limit)
     scene.objects += _oncoming_vehicles(rng, oncoming, t, int(rng.integers(0, 3)), 100)
     scene.objects += _pedestrians(rng, route.offset(-cfg.lane_width / 2 - 1.5), int(rng.integers(0, 3)), 200)
+    scene.objects += _roadside_objects(rng, route.offset(-cfg.lane_width / 2 - 0.7), int(rng.integers(0, 3)), 500)
     if family in ("follow", "stopped_lead"):
         length, width = _vehicle_size(rng)
         if family == "follow":
