@@ -35,18 +35,22 @@ def test_scenes_are_valid_and_deterministic():
 def test_expert_drives_well_and_constant_velocity_does_not_everywhere():
     from nord_verl.rewards.pdm import pdm_score
 
-    expert, constant = {}, {}
-    for i in range(24):
-        synthetic = make_scene(7_000 + i, FAMILIES[i % len(FAMILIES)])
-        scene = Scene.from_json(synthetic.record)
-        expert.setdefault(synthetic.family, []).append(pdm_score(scene, synthetic.expert).score)
-        t = 0.5 * np.arange(1, 9)
-        cv = np.stack([synthetic.velocity[0] * t, 0 * t, 0 * t], axis=-1)
-        constant.setdefault(synthetic.family, []).append(pdm_score(scene, cv).score)
-    assert np.mean([s for v in expert.values() for s in v]) > 0.9
-    # driving straight through a stopped car or off a left bend must be punished
-    assert np.mean(constant["stopped_lead"]) < np.mean(expert["stopped_lead"]) - 0.2
-    assert np.mean(constant["curve_left"]) < np.mean(expert["curve_left"]) - 0.2
+    def scores(family: str, seeds: range) -> tuple[float, float]:
+        expert, constant = [], []
+        for seed in seeds:
+            synthetic = make_scene(seed, family)
+            scene = Scene.from_json(synthetic.record)
+            t = 0.5 * np.arange(1, 9)
+            expert.append(pdm_score(scene, synthetic.expert).score)
+            constant.append(pdm_score(scene, np.stack([synthetic.velocity[0] * t, 0 * t, 0 * t], axis=-1)).score)
+        return float(np.mean(expert)), float(np.mean(constant))
+
+    expert_all = [scores(family, range(7_000, 7_003))[0] for family in FAMILIES]
+    assert np.mean(expert_all) > 0.9
+    # driving straight on towards a stopped car or off a left bend must be punished
+    for family in ("stopped_lead", "curve_left"):
+        expert, constant = scores(family, range(7_100, 7_108))
+        assert constant < expert - 0.25, family
 
 
 def test_stopped_lead_expert_stops_behind_the_lead():
