@@ -233,6 +233,42 @@ def test_rerun_after_a_cache_file_changed_rebuilds_the_store(tmp_path):
     assert after.ego.x == read_metric_cache(other).ego.x != before.ego.x
 
 
+def test_rerun_after_a_log_or_the_split_changed(tmp_path):
+    import os
+
+    logs = _make_dataset(tmp_path)
+    args = _args(tmp_path, metric_cache=None, no_parquet=True)
+    assert navsim_cli.main(args) == 0
+    out = tmp_path / "out" / "navmini"
+
+    def speeds() -> dict[str, float]:
+        rows = [json.loads(line) for line in (out / "samples.jsonl").read_text().splitlines()]
+        return {row["sample_id"]: row["velocity"][0] for row in rows}
+
+    before = speeds()
+    # log_a recorded again at another speed, same tokens: its samples are converted again.
+    log_a = tmp_path / "navsim_logs" / "log_a.pkl"
+    frames = synthetic_openscene_log("log_a", FRAMES["log_a"], ArcMotion(4.0, 0.4, 0.02),
+                                     sensor_root=tmp_path / "sensor_blobs", origin=ORIGINS["log_a"], command=0,
+                                     no_route_frames=(5,))
+    frames[CACHE_TOKENS["log_a"][0]]["token"] = CACHE_TOKENS["log_a"][1]
+    write_openscene_log(log_a, frames)
+    later = log_a.stat().st_mtime_ns + 10**9
+    os.utime(log_a, ns=(later, later))
+    assert navsim_cli.main(args) == 0
+    after = speeds()
+    assert after.keys() == before.keys()
+    changed = {token for token in after if after[token] != before[token]}
+    assert changed == {f["token"] for f in logs["log_a"]} & set(after)  # log_a's samples, and only those
+
+    # The split lists other tokens under the same file name: refused, not mixed with the old parts.
+    config = yaml.safe_load((tmp_path / "scene_filter" / "navmini.yaml").read_text())
+    config["tokens"] = config["tokens"][:-1]
+    (tmp_path / "scene_filter" / "navmini.yaml").write_text(yaml.safe_dump(config))
+    with pytest.raises(ValueError, match="an earlier run used other settings"):
+        navsim_cli.main(args)
+
+
 class _Evil:
     def __reduce__(self):
         import subprocess

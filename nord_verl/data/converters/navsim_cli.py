@@ -2,7 +2,7 @@
 
 Output under ``OUT/<name>/`` (``name``: ``--name``, else the split YAML's file name)::
 
-    parts/<log>.json          samples and counts of one log (resume unit)
+    parts/<log>.<hash>.json   samples and counts of one log (resume unit)
     scene_store.parts/*.store scenes of a chunk of metric-cache files (resume unit)
     scenes.store              the scene store the PDM reward reads (extra_info["scene_store"])
     scenes.store.parts.json   the parts the store was merged from
@@ -13,8 +13,9 @@ Output under ``OUT/<name>/`` (``name``: ``--name``, else the split YAML's file n
     report.json               counts: logs, scenes, samples, skipped by reason, matching
 
 Logs and cache chunks are converted in parallel (``--workers``); a rerun with the same
-settings skips finished logs and chunks. A chunk is named by its cache files' paths, sizes and
-modification times, so a cache file replaced since is converted again and the store remerged.
+settings skips finished logs and chunks. A resume unit is named by its input files' paths, sizes
+and modification times, so a log or cache file replaced since is converted again (and the store
+remerged); a split YAML whose scene filter changed is refused like other changed settings.
 """
 
 from __future__ import annotations
@@ -232,6 +233,7 @@ def convert(args: argparse.Namespace) -> dict:
         out_dir,
         {
             "split_yaml": str(args.split_yaml.resolve()),
+            "scene_filter_sha1": _scene_filter_hash(scene_filter),
             "past_frames": args.past_frames,
             "future_frames": args.future_frames,
             "copy_images": args.copy_images,
@@ -253,7 +255,7 @@ def convert(args: argparse.Namespace) -> dict:
     if not logs:
         raise FileNotFoundError(f"--logs {args.logs}: no log pickle of split {name} found")
     tasks = [
-        LogTask(str(p), str(out_dir / "parts" / f"{p.stem}.json"), str(args.sensors), str(out_dir),
+        LogTask(str(p), str(out_dir / "parts" / f"{p.stem}.{_files_fingerprint([p])}.json"), str(args.sensors), str(out_dir),
                 args.past_frames, args.future_frames, args.copy_images, args.skip_corrupt)
         for p in logs
     ]
@@ -343,6 +345,13 @@ def attach_scene_store(samples: list[DrivingSample], args: argparse.Namespace, o
         replace(s, scene=NavsimSceneRef(scene_token=s.sample_id, scene_store=reference)) if s.sample_id in in_store else s
         for s in samples
     ]
+
+
+def _scene_filter_hash(scene_filter: SceneFilter) -> str:
+    """A hash of everything the scene filter selects by (the token list of navtrain included)."""
+    fields = {name: getattr(scene_filter, name) for name in scene_filter.__dataclass_fields__}
+    fields["tokens"] = None if scene_filter.tokens is None else sorted(scene_filter.tokens)
+    return hashlib.sha1(json.dumps(fields, sort_keys=True).encode()).hexdigest()
 
 
 def _files_fingerprint(paths: list[Path]) -> str:
