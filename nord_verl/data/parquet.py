@@ -44,7 +44,6 @@ import json
 import logging
 import os
 import re
-import tempfile
 from collections.abc import Callable, Iterable
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, field
@@ -55,6 +54,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 from tqdm.auto import tqdm
 
+from nord_verl.atomic import atomic_path, write_bytes_atomic
 from nord_verl.data.sample import CAMERAS, DrivingSample, SampleError
 from nord_verl.data.prompt import PromptConfig, SampleTokens, answer_text, build_messages, encode_samples, get_codebook
 
@@ -140,19 +140,6 @@ def _safe_name(sample_id: str) -> str:
     return safe
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as handle:
-            handle.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def image_problem(source: str | os.PathLike | bytes, how: str) -> str | None:
     """Why ``source`` (a path or encoded bytes) is not a readable image, or ``None`` if it is.
 
@@ -226,7 +213,7 @@ class _ImageStore:
             return {"bytes": source if isinstance(source, bytes) else source.read_bytes(), **limits}
         if isinstance(source, bytes):
             path = self.out_dir / self.config.images_subdir / f"{_safe_name(sample.sample_id)}_{camera}.jpg"
-            _atomic_write_bytes(path, source)
+            write_bytes_atomic(path, source)
         else:
             path = source
         if self.config.image_mode == "absolute":
@@ -314,15 +301,8 @@ def _existing_metadata(path: Path) -> dict[str, Any] | None:
 def _write_table(path: Path, rows: list[dict[str, Any]], metadata: dict[str, Any]) -> None:
     table = pa.Table.from_pylist(rows)
     table = table.replace_schema_metadata({**(table.schema.metadata or {}), METADATA_KEY: json.dumps(metadata)})
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path) as tmp:
         pq.write_table(table, tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
 
 
 def _write_sharded(
@@ -390,7 +370,7 @@ def _write_sharded(
     if stale:
         logger.warning("%s: %d shard(s) from an earlier, longer write are not part of this one: %s", out, len(stale), stale)
     manifest = {"kind": kind, "rows": result.rows, "shards": [p.name for p in result.shards], "settings": settings}
-    _atomic_write_bytes(out / f"{name}.shards.json", json.dumps(manifest, indent=1).encode())
+    write_bytes_atomic(out / f"{name}.shards.json", json.dumps(manifest, indent=1).encode())
     logger.info("%s", result)
     return result
 

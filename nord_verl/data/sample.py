@@ -25,13 +25,13 @@ import base64
 import json
 import math
 import os
-import tempfile
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, Union
 
 import numpy as np
 
+from nord_verl.atomic import atomic_path
 from nord_verl.rewards.rfs import RFS_MAX
 
 BENCHMARKS: tuple[str, ...] = ("navsim", "waymo_e2e")
@@ -318,21 +318,11 @@ def _scene_from_json(sample_id: str, benchmark: str, value: Any) -> SceneRef:
 
 def write_samples_jsonl(samples: Iterable[DrivingSample], path: str | os.PathLike) -> int:
     """Write one :meth:`DrivingSample.to_dict` JSON object per line, atomically; returns the count."""
-    path = os.fspath(path)
-    directory = os.path.dirname(os.path.abspath(path))
-    os.makedirs(directory, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=directory, prefix=f".{os.path.basename(path)}.", suffix=".tmp")
     count = 0
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as handle:
-            for sample in samples:
-                handle.write(json.dumps(sample.to_dict(), separators=(",", ":")) + "\n")
-                count += 1
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    with atomic_path(path) as tmp, open(tmp, "w", encoding="utf-8") as handle:
+        for sample in samples:
+            handle.write(json.dumps(sample.to_dict(), separators=(",", ":")) + "\n")
+            count += 1
     return count
 
 

@@ -30,6 +30,7 @@ from collections import Counter
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from nord_verl.atomic import atomic_path, write_bytes_atomic
 from nord_verl.data.converters.openscene import (
     CAMERA_FOR_SLOT,
     LogFormatError,
@@ -45,7 +46,6 @@ from nord_verl.data.converters.common import (
     check_settings,
     prompt_config,
     run_tasks,
-    write_atomic,
 )
 from nord_verl.data.sample import DrivingSample, NavsimSceneRef
 from nord_verl.scenes.metric_cache import MetricCacheError, metric_cache_paths, read_metric_cache
@@ -163,16 +163,14 @@ def _copy_images(sample: DrivingSample, out_dir: Path) -> DrivingSample:
     for slot, source in zip(CAMERA_FOR_SLOT, sample.images):
         rel = f"images/{sample.meta['log_name']}/{CAMERA_FOR_SLOT[slot]}/{sample.sample_id}.jpg"
         target = out_dir / rel
-        target.parent.mkdir(parents=True, exist_ok=True)
-        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-        shutil.copyfile(source, tmp)
-        os.replace(tmp, target)
+        with atomic_path(target) as tmp:
+            shutil.copyfile(source, tmp)
         images.append(str(target.resolve()))
     return replace(sample, images=tuple(images))
 
 
 def _write_json_atomic(path: Path, value) -> None:
-    write_atomic(path, json.dumps(value).encode())
+    write_bytes_atomic(path, json.dumps(value).encode())
 
 
 # ----------------------------------------------------------------------------- metric cache -> store

@@ -26,9 +26,9 @@ import os
 import struct
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
-from pathlib import Path
 from typing import BinaryIO
 
+from nord_verl.atomic import atomic_path
 from nord_verl.data.converters.crc32c import masked_crc32c
 
 HEADER_BYTES = 12  # uint64 length + uint32 masked CRC of it
@@ -196,16 +196,9 @@ def encode_record(payload: bytes | bytearray | memoryview) -> bytes:
 
 def write_records(path: str | os.PathLike, payloads: Iterable[bytes | bytearray | memoryview]) -> int:
     """Write payloads as one TFRecord file, atomically (temp file + rename). Returns the count."""
-    path = Path(path)
-    tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     count = 0
-    try:
-        with open(tmp, "wb") as f:
-            for payload in payloads:
-                f.write(encode_record(payload))
-                count += 1
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        for payload in payloads:
+            f.write(encode_record(payload))
+            count += 1
     return count

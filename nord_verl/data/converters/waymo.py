@@ -26,7 +26,7 @@ from typing import Any, BinaryIO
 
 import numpy as np
 
-from nord_verl.data.converters.common import write_atomic
+from nord_verl.atomic import write_bytes_atomic
 from nord_verl.data.converters.e2ed_frame import FRONT_CAMERAS, E2EDFrame, EgoTrajectoryStates, decode_e2ed_frame
 from nord_verl.data.converters.tfrecord import CorruptRecordError, RecordLocation, read_record
 from nord_verl.data.sample import CAMERAS, DrivingSample, WaymoRaterRef, command_from_waymo_intent
@@ -200,7 +200,7 @@ def frame_to_sample(
     images = []
     for slot, data in jpegs.items():
         rel = image_relpath(frame, slot)
-        write_atomic(split_dir / rel, data)
+        write_bytes_atomic(split_dir / rel, data)
         images.append(rel)
     cluster = None
     if scenario_clusters:
@@ -325,8 +325,8 @@ def convert_chunk(task: ChunkTask) -> ChunkResult:
     # The counts first: the part file's existence is what marks the chunk as done.
     done = {"frames": result.frames, "samples": result.samples, "with_raters": result.with_raters,
             "counts": dict(result.counts), "problems": result.problems}
-    write_atomic(counts_path(part), json.dumps(done).encode())
-    write_atomic(part, "".join(line + "\n" for line in lines).encode())
+    write_bytes_atomic(counts_path(part), json.dumps(done).encode())
+    write_bytes_atomic(part, "".join(line + "\n" for line in lines).encode())
     return result
 
 
