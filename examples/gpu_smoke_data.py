@@ -15,28 +15,6 @@ import json
 from pathlib import Path
 
 
-def save_vllm_sized_model(out_dir: Path, seed: int = 0) -> Path:
-    """A random Qwen2.5-VL with 64-wide attention heads (vLLM's kernels reject the 16-wide heads
-    of :func:`nord_verl.model.tiny.tiny_qwen2_5_vl_config`), tied embeddings, the tiny processor."""
-    import torch
-    from transformers import Qwen2_5_VLForConditionalGeneration
-
-    from nord_verl.model.tiny import build_tiny_processor, tiny_qwen2_5_vl_config
-
-    processor = build_tiny_processor()
-    config = tiny_qwen2_5_vl_config(processor.tokenizer, hidden_size=256, num_layers=2)
-    vision = config.vision_config
-    vision.hidden_size, vision.num_heads, vision.intermediate_size = 128, 2, 256
-    config.text_config.max_position_embeddings = 8192
-    torch.manual_seed(seed)
-    model = Qwen2_5_VLForConditionalGeneration(config)
-    model.generation_config.eos_token_id = config.text_config.eos_token_id
-    model.generation_config.pad_token_id = config.text_config.pad_token_id
-    model.save_pretrained(out_dir)
-    processor.save_pretrained(out_dir)
-    return out_dir
-
-
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--out", required=True, help="output directory")
@@ -49,6 +27,7 @@ def main() -> int:
     from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
     from nord_verl.demo.world import WorldSizes, build_world, split_items
     from nord_verl.model.checkpoint import prepare_checkpoint
+    from nord_verl.model.tiny import save_tiny_qwen2_5_vl
 
     out = Path(args.out)
     items = build_world(out / "world", WorldSizes(sft=args.sft_scenes, rl=args.rl_scenes, eval=args.val_scenes),
@@ -61,7 +40,9 @@ def main() -> int:
         "rl_train": write_rl_parquet([i.sample for i in split_items(items, "rl")], data, "rl_train", writer=writer),
         "rl_val": write_rl_parquet([i.sample for i in split_items(items, "eval")], data, "rl_val", writer=writer),
     }
-    save_vllm_sized_model(out / "model_base", args.seed)
+    # 64-wide attention heads: vLLM's kernels reject the 16-wide heads of the default tiny model.
+    save_tiny_qwen2_5_vl(out / "model_base", seed=args.seed, hidden_size=256, vision_hidden_size=128,
+                         max_position_embeddings=8192)
     info = prepare_checkpoint(out / "model_base", out / "model", vocab_size=2048, seed=args.seed)
     summary = {name: result.hydra_list() for name, result in written.items()}
     summary["model"] = str(out / "model")

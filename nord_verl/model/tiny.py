@@ -83,8 +83,19 @@ def build_tiny_processor(min_pixels: int = 784, max_pixels: int = 401408):
     )
 
 
-def tiny_qwen2_5_vl_config(tokenizer, hidden_size: int = 64, num_layers: int = 2, tie_word_embeddings: bool = True):
-    """A Qwen2.5-VL config of a few hundred thousand parameters sized for ``tokenizer``."""
+def tiny_qwen2_5_vl_config(
+    tokenizer,
+    hidden_size: int = 64,
+    num_layers: int = 2,
+    tie_word_embeddings: bool = True,
+    vision_hidden_size: int = 32,
+    max_position_embeddings: int = 4096,
+):
+    """A Qwen2.5-VL config of a few hundred thousand parameters sized for ``tokenizer``.
+
+    Text and vision towers have 4 and 2 attention heads, so ``hidden_size=256,
+    vision_hidden_size=128`` gives the 64-wide heads that GPU attention kernels expect.
+    """
     from transformers import Qwen2_5_VLConfig
 
     ids = {name: tokenizer.convert_tokens_to_ids(name) for name in SPECIAL_TOKENS}
@@ -102,7 +113,7 @@ def tiny_qwen2_5_vl_config(tokenizer, hidden_size: int = 64, num_layers: int = 2
             num_hidden_layers=num_layers,
             num_attention_heads=num_heads,
             num_key_value_heads=2,
-            max_position_embeddings=4096,
+            max_position_embeddings=max_position_embeddings,
             rope_scaling={"type": "mrope", "mrope_section": mrope_section},
             bos_token_id=ids["<|endoftext|>"],
             eos_token_id=ids["<|im_end|>"],
@@ -111,8 +122,8 @@ def tiny_qwen2_5_vl_config(tokenizer, hidden_size: int = 64, num_layers: int = 2
         ),
         vision_config=dict(
             depth=2,
-            hidden_size=32,
-            intermediate_size=64,
+            hidden_size=vision_hidden_size,
+            intermediate_size=2 * vision_hidden_size,
             num_heads=2,
             out_hidden_size=hidden_size,
             patch_size=14,
@@ -136,6 +147,8 @@ def save_tiny_qwen2_5_vl(
     hidden_size: int = 64,
     num_layers: int = 2,
     tie_word_embeddings: bool = True,
+    vision_hidden_size: int = 32,
+    max_position_embeddings: int = 4096,
     min_pixels: int = 784,
     max_pixels: int = 401408,
 ) -> Path:
@@ -151,7 +164,12 @@ def save_tiny_qwen2_5_vl(
     out.mkdir(parents=True, exist_ok=True)
     processor = build_tiny_processor(min_pixels=min_pixels, max_pixels=max_pixels)
     config = tiny_qwen2_5_vl_config(
-        processor.tokenizer, hidden_size=hidden_size, num_layers=num_layers, tie_word_embeddings=tie_word_embeddings
+        processor.tokenizer,
+        hidden_size=hidden_size,
+        num_layers=num_layers,
+        tie_word_embeddings=tie_word_embeddings,
+        vision_hidden_size=vision_hidden_size,
+        max_position_embeddings=max_position_embeddings,
     )
     torch.manual_seed(seed)
     model = Qwen2_5_VLForConditionalGeneration(config)
