@@ -10,14 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import json
+import sys
 import re
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from omegaconf import OmegaConf
-from tensordict import TensorDict
 from verl import DataProto
 
 from nord_verl import cli
@@ -29,6 +28,9 @@ from nord_verl.rewards.rfs import normalized_rfs, rater_feedback_score, resample
 from nord_verl.scenes.metric_cache import read_metric_cache
 from nord_verl.trajectory import KDiscCodebook
 from nord_verl.trajectory.tokens import format_tokens, parse_tokens
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _verl_helpers import agent_loop_reward_input  # noqa: E402
 
 pytest.importorskip("qwen_vl_utils")
 
@@ -120,27 +122,8 @@ def prompt_ids(raw_prompt: list[dict], processor, data_config) -> list[int]:
 def reward_input(batch: dict, row: int, prompt: list[int], response: list[int]) -> DataProto:
     """One rollout as AgentLoopWorker._compute_score hands it to the reward loop: the row's
     non-tensor fields from the dataset, plus the agent loop's own fields."""
-    prompts = torch.tensor(prompt, dtype=torch.int64)
-    responses = torch.tensor(response, dtype=torch.int64)
-    input_ids = torch.cat([prompts, responses])
-    tensors = TensorDict(
-        {
-            "prompts": prompts[None],
-            "responses": responses[None],
-            "attention_mask": torch.ones_like(input_ids)[None],
-            "input_ids": input_ids[None],
-            "position_ids": torch.arange(input_ids.numel())[None],
-        },
-        batch_size=1,
-    )
-    non_tensor = {k: np.array([v[row]], dtype=object) for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype == object}
-    non_tensor.update(
-        __num_turns__=np.array([2]),
-        tool_extra_fields=np.array([{}], dtype=object),
-        prompt_len=np.array([len(prompt)]),
-        response_len=np.array([len(response)]),
-    )
-    return DataProto(batch=tensors, non_tensor_batch=non_tensor)
+    fields = {k: v[row] for k, v in batch.items() if isinstance(v, np.ndarray) and v.dtype == object}
+    return agent_loop_reward_input(prompt, response, fields)
 
 
 def response_ids(tokenizer, text: str) -> list[int]:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +27,9 @@ from nord_verl.rewards.nord_reward import load_codebook
 from nord_verl.rewards.output_format import parse_output
 from nord_verl.rewards.rfs import resample_10hz_to_4hz
 from nord_verl.trajectory.tokens import format_tokens, token_strings
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _verl_helpers import agent_loop_reward_input  # noqa: E402
 
 V = 2048
 IDS10 = [242, 150, 172, 7, 2047, 0, 1000, 1500, 33, 99]
@@ -103,35 +107,13 @@ def _spaced(tokenizer, traj_ids) -> list[int]:
 
 def _agent_loop_item(prompt_ids, response_ids, data_source, ground_truth, extra_info=None) -> DataProto:
     """One rollout as verl's AgentLoopWorker._compute_score sends it to a reward-loop worker."""
-    prompts = torch.tensor(prompt_ids, dtype=torch.int64)
-    responses = torch.tensor(response_ids, dtype=torch.int64)
-    input_ids = torch.cat([prompts, responses])
-    batch = TensorDict(
-        {
-            "prompts": prompts[None],
-            "responses": responses[None],
-            "attention_mask": torch.ones_like(input_ids)[None],
-            "input_ids": input_ids[None],
-            "position_ids": torch.arange(input_ids.numel())[None],
-        },
-        batch_size=1,
-    )
     fields = {
         "data_source": data_source,
         "reward_model": {"style": "rule", "ground_truth": ground_truth},
         "extra_info": extra_info if extra_info is not None else {"index": 0, "split": "train"},
         "index": 0,
     }
-    non_tensor = {k: np.array([v]) for k, v in fields.items()}
-    non_tensor.update(
-        {
-            "__num_turns__": np.array([2]),
-            "tool_extra_fields": np.array([{}], dtype=object),
-            "prompt_len": np.array([len(prompt_ids)]),
-            "response_len": np.array([len(response_ids)]),
-        }
-    )
-    return DataProto(batch=batch, non_tensor_batch=non_tensor)
+    return agent_loop_reward_input(prompt_ids, response_ids, fields)
 
 
 @pytest.fixture(scope="module")
