@@ -93,10 +93,10 @@ def build_codebook(items: list[DemoItem], vocab_size: int, path: Path, seed: int
     from nord_verl.trajectory import KDiscCodebook
 
     trajectories = np.stack([np.concatenate([np.zeros((1, 3)), item.expert_10hz]) for item in items if item.split != "eval"])  # [N, 41, 3]
-    # With the default disc radius the few segments of this set run out before the vocabulary
-    # is full and the rest is filled by farthest-point sampling (recorded in the codebook's
-    # metadata and the report). A smaller radius avoids that but reconstructs held-out
-    # experts worse (PDMS through the codebook 90.8 at 0.05 m vs 94.6 by default, 64 eval scenes).
+    # With the builder's default disc radius the few segments of this set run out before the
+    # vocabulary is full and the rest is filled by farthest-point sampling, which the builder
+    # warns about. That is expected here; the split is recorded in the codebook's metadata and
+    # the report. (docs/demo.md compares other radii and sizes.)
     with warnings.catch_warnings():
         warnings.filterwarnings("ignore", message="k-disc pool emptied")
         codebook = KDiscCodebook.build(trajectories, vocab_size=vocab_size, seed=seed, description="nord-verl demo synthetic experts", progress=progress)
