@@ -17,7 +17,8 @@ The expert (ground truth) drives the route centerline with a jerk-limited IDM sp
 controller (IDM gap term with the official PDM-Closed IDM parameters, specs/pdm_score.md
 §1.8) and a curvature speed limit. Its 51 poses at 0.1 s are both the ``pdm_closed``
 reference of the record and, sampled at 0.5 s, the expert trajectory of the sample, so a
-planner that copies the expert reaches EP = 1. Map polygons overlap where they meet, so
+planner that copies the expert reaches EP close to 1 (the scorer re-interpolates the 2 Hz
+poses, so its tracked path differs slightly from the 10 Hz reference's). Map polygons overlap where they meet, so
 no corner falls into a seam (§2.6 "geometry advice").
 """
 
