@@ -31,8 +31,8 @@ def add_common_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--workers", type=int, default=1, help="scoring processes (default: 1)")
     parser.add_argument("--name", default="NoRD", help="method name in the table (default: NoRD)")
     parser.add_argument("--out", default=None, metavar="DIR",
-                        help="output directory for the Markdown / CSV / JSON files (default: next to the dump, "
-                             "'<dump>_eval')")
+                        help="output directory for the Markdown / CSV / JSON files (default: next to the evaluated "
+                             "file, '<dump>_eval' for a JSONL file, '<dir>/<step>_eval' for a dump directory)")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
 

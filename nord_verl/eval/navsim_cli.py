@@ -10,7 +10,7 @@ from nord_verl.eval.common import add_common_arguments, load_tokenizer, print_re
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_common_arguments(parser)
     parser.add_argument("--best-of", type=int, default=6, metavar="N",
-                        help="best-of-N oracle over each scene's first N answers by PDMS (paper: 6; 1 = off)")
+                        help="best-of-N oracle over each scene's first N answers by PDMS (paper: 6; 1 = off; default: 6)")
     parser.add_argument("--scene-store", default=None, metavar="PATH",
                         help="scene store of the evaluated split, for samples whose extra_info names no scene file")
     parser.add_argument("--scene-dir", default=None, metavar="DIR",
