@@ -16,7 +16,7 @@ from pathlib import Path
 
 
 def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--sft-scenes", type=int, default=32, help="scenes in the SFT split (default: 32)")
     parser.add_argument("--rl-scenes", type=int, default=16, help="scenes in the RL split (default: 16)")
