@@ -77,6 +77,10 @@ def main(args: argparse.Namespace) -> int:
         config = config_from_args(args)
     except ValueError as error:
         raise SystemExit(f"nord-verl demo: {error}") from None
+    if args.no_progress:
+        from transformers.utils import logging as hf_logging
+
+        hf_logging.disable_progress_bar()  # also transformers' own "Loading weights" / "Writing model shards" bars
     summary = run_demo(config)
     print()
     print(pdms_table(summary.evals))
