@@ -37,7 +37,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="answers per sample (default: 1); for the best-of-6 oracle use --n 6 with a sampling "
                              "temperature such as 1.0, since at 0.01 the answers are nearly identical")
     parser.add_argument("--temperature", type=float, default=VALIDATION_TEMPERATURE,
-                        help=f"sampling temperature (paper validation: {VALIDATION_TEMPERATURE})")
+                        help=f"sampling temperature (default: {VALIDATION_TEMPERATURE}, the paper's validation temperature)")
     parser.add_argument("--top-p", type=float, default=1.0, help="nucleus sampling threshold (default: 1.0)")
     parser.add_argument("--max-tokens", type=int, default=32,
                         help="generated-token limit per answer; 10 TRAJ tokens + 9 spaces + EOS = 20 (default: 32)")
