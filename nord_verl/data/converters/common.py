@@ -29,7 +29,7 @@ def add_output_arguments(parser: argparse.ArgumentParser) -> None:
         "--image-mode", choices=("relative", "absolute", "bytes"), default="relative",
         help="how parquet rows refer to images: paths relative to the parquet folder (default), absolute paths, or JPEG bytes",
     )
-    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048)")
+    parser.add_argument("--vocab-size", type=int, default=2048, help="trajectory vocabulary of the shipped codebook (512 or 2048; default 2048)")
     parser.add_argument("--codebook", type=Path, default=None, help="a saved KDiscCodebook .npz instead of the shipped one")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
