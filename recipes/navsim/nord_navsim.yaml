@@ -209,7 +209,7 @@ algorithm:
 
 # Reward computation (reward-loop workers).
 reward:
-  # Reward-loop workers; PDM simulation is CPU-bound (~10-50 ms per response), 1024 responses per step.
+  # Reward-loop workers; the PDM score is CPU-bound (about 1 ms per response in a group of 8, docs/pdm.md; more on scenes with many objects), 1024 responses per step.
   num_workers: 16
 
   # Reward-loop manager that turns a response into a score.
