@@ -49,13 +49,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def main(args: argparse.Namespace) -> int:
     output = args.output or args.trajectories.with_suffix(".pdm.jsonl")
-    try:  # unusable inputs: one line naming the file, not a traceback
-        scenes = _SceneSource(args.scenes)
-        done, previous = _existing_rows(output) if args.resume else (set(), [])
-        lines = list(_read_lines(args.trajectories))
-    except (OSError, ValueError, LookupError) as error:
-        print(f"nord-verl score-navsim: error: {error}", file=sys.stderr)
-        return 2
+    # Unusable inputs raise ValueError / OSError naming the file; nord-verl prints them in one line.
+    scenes = _SceneSource(args.scenes)
+    done, previous = _existing_rows(output) if args.resume else (set(), [])
+    lines = list(_read_lines(args.trajectories))
     writer = _RowWriter(output, append=bool(args.resume and previous))
     rows = list(previous)
     try:
