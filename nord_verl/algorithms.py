@@ -125,13 +125,20 @@ def compute_policy_loss_asym_clip(
         clipped_low = clipped_active & (ratio < 1.0 - low)
         dual_active = (surrogate > -advantages * ratio_c) & (advantages < 0)
         ratio_on_mask = ratio[mask]
-        metrics = {
-            "actor/pg_clipfrac": masked_mean(clipped_active.float(), mask).item(),
-            "actor/pg_clipfrac_high": masked_mean(clipped_high.float(), mask).item(),
-            "actor/pg_clipfrac_low": masked_mean(clipped_low.float(), mask).item(),
-            "actor/pg_clipfrac_lower": masked_mean(dual_active.float(), mask).item(),
-            "actor/ppo_kl": masked_mean(-log_ratio, mask).item(),
-            "actor/ratio_mean": ratio_on_mask.mean().item() if ratio_on_mask.numel() else 1.0,
-            "actor/ratio_max": ratio_on_mask.max().item() if ratio_on_mask.numel() else 1.0,
-        }
+        if ratio_on_mask.numel() == 0:
+            ratio_on_mask = torch.ones(1, dtype=ratio.dtype, device=ratio.device)
+        names = ("pg_clipfrac", "pg_clipfrac_high", "pg_clipfrac_low", "pg_clipfrac_lower", "ppo_kl", "ratio_mean", "ratio_max")
+        values = torch.stack(
+            [
+                masked_mean(clipped_active.float(), mask),
+                masked_mean(clipped_high.float(), mask),
+                masked_mean(clipped_low.float(), mask),
+                masked_mean(dual_active.float(), mask),
+                masked_mean(-log_ratio, mask),
+                ratio_on_mask.mean(),
+                ratio_on_mask.max(),
+            ]
+        )
+        # One device-to-host copy for all metrics instead of one sync per value.
+        metrics = {f"actor/{name}": value for name, value in zip(names, values.tolist())}
     return pg_loss, metrics
