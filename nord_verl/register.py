@@ -6,12 +6,14 @@ light and must never fail on a second import. Run ``nord-verl check`` to see whe
 registration worked.
 
 Registered names: advantage estimator ``dr_grpo``, policy loss ``asym_clip``,
-reward-loop manager ``nord_traj``.
+reward-loop manager ``nord_traj``; with ``VERL_PLATFORM=cpu`` also the CPU platform and the
+``hf`` rollout (:mod:`nord_verl.cpu_backend`).
 """
 
 from __future__ import annotations
 
 from typing import Any, Callable
+
 
 def _same_function(a: Callable, b: Callable) -> bool:
     # A re-imported module yields a new function object for the same definition.
@@ -37,6 +39,11 @@ def register_all() -> None:
     _put(core_algos.POLICY_LOSS_REGISTRY, "asym_clip", algorithms.compute_policy_loss_asym_clip, "policy loss")
 
     import nord_verl.rewards.manager  # noqa: F401  registers "nord_traj" into verl's reward-loop registry
+
+    from nord_verl import cpu_backend
+
+    if cpu_backend.requested():
+        cpu_backend.activate()
 
 
 register_all()

@@ -1,0 +1,63 @@
+"""Opt-in CPU backend: verl 0.9.1's own trainers (``main_ppo``, ``sft_trainer``) on a machine without a GPU.
+
+Inert unless ``VERL_PLATFORM=cpu`` is set: then, on every ``import verl`` (through
+``nord_verl.register``), :func:`activate` puts into verl
+
+* the platform ``cpu`` (``PlatformRegistry``, public): device ``cpu``, backend ``gloo``;
+* the rollout ``hf`` (``RolloutReplicaRegistry``, public; and the server adapter in the private
+  ``verl.workers.rollout.base._ROLLOUT_REGISTRY``): transformers ``generate`` in a Ray actor;
+* ``VERL_ENGINE_DEVICE=cuda`` unless set: verl registers its FSDP engines for cuda and npu only
+  (``verl/workers/engine/fsdp/transformer_impl.py``) and honours this variable when it picks one
+  (``verl/workers/engine/base.py:EngineRegistry.get_engine_cls``); the engine then runs on the
+  platform's device, the CPU;
+* the two workarounds of verl 0.9.1 internals in :mod:`nord_verl.cpu_backend.workarounds`.
+
+On a GPU machine (no ``VERL_PLATFORM=cpu``) none of this is imported. ``nord-verl check`` says
+whether the backend is active. The recipe layer is ``recipes/*/nord_*_cpu.yaml``.
+"""
+
+from __future__ import annotations
+
+import os
+
+PLATFORM_NAME = "cpu"
+ROLLOUT_NAME = "hf"
+ADAPTER_PATH = "nord_verl.cpu_backend.hf_replica.HFServerAdapter"
+
+_active = False
+
+
+def requested() -> bool:
+    """True where the user asked for verl's CPU platform (``VERL_PLATFORM=cpu``)."""
+    return os.environ.get("VERL_PLATFORM", "").strip().lower() == PLATFORM_NAME
+
+
+def active() -> bool:
+    """True once :func:`activate` has run in this process."""
+    return _active
+
+
+def _load_replica():
+    from nord_verl.cpu_backend.hf_replica import HFReplica
+
+    return HFReplica
+
+
+def activate() -> None:
+    """Register the CPU platform and the ``hf`` rollout; install the workarounds (idempotent)."""
+    global _active
+    if _active:
+        return
+    from verl.plugin.platform import PlatformRegistry
+    from verl.workers.rollout import base as rollout_base
+    from verl.workers.rollout.replica import RolloutReplicaRegistry
+
+    from nord_verl.cpu_backend import workarounds
+    from nord_verl.cpu_backend.platform import PlatformCPU
+
+    PlatformRegistry.register(platform=PLATFORM_NAME)(PlatformCPU)
+    RolloutReplicaRegistry.register(ROLLOUT_NAME, _load_replica)
+    rollout_base._ROLLOUT_REGISTRY[(ROLLOUT_NAME, "async")] = ADAPTER_PATH
+    os.environ.setdefault("VERL_ENGINE_DEVICE", "cuda")
+    workarounds.install()
+    _active = True
