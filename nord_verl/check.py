@@ -14,6 +14,8 @@ import os
 import sys
 import traceback
 
+from nord_verl import cpu_backend
+
 # The names nord_verl.register puts into verl (DESIGN.md "Contracts").
 ADV_ESTIMATORS = ("dr_grpo",)
 POLICY_LOSSES = ("asym_clip",)
@@ -50,7 +52,10 @@ def check_registrations(verbose: bool = True) -> dict[str, bool]:
             print(f"warning: VERL_USE_EXTERNAL_PLUGINS={policy!r} excludes nord_verl")
         print("importing verl ...", flush=True)
     found = registered_names()
+    if cpu_backend.requested():
+        found |= cpu_backend.registered()
     if verbose:
+        print(f"cpu backend    {cpu_backend.status()}")
         for name, ok in found.items():
             print(f"{'ok     ' if ok else 'MISSING'} {name}")
     if not all(found.values()):

@@ -9,7 +9,6 @@ import os
 
 import numpy as np
 import pytest
-import torch
 
 from nord_verl.demo.render import CAMERA_NAMES, COLOURS, CameraRig, render_cameras
 from nord_verl.scenes import Scene
@@ -78,82 +77,96 @@ def test_cameras_show_road_and_lead_vehicle():
     assert not np.array_equal(side, front)
 
 
-@pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
-    from nord_verl.demo.pipeline import DemoConfig, ModelConfig, run_demo
-    from nord_verl.demo.train import RLConfig, SFTConfig
+QUICK = dict(sft_scenes=16, rl_scenes=8, eval_scenes=8, sft_steps=40, rl_steps=2, prompts_per_step=2)
+
+
+def quick_config(out):
+    from nord_verl.demo.pipeline import DemoConfig, ModelConfig, RLConfig, SFTConfig
     from nord_verl.demo.world import WorldSizes
 
-    config = DemoConfig(
-        out=str(tmp_path_factory.mktemp("demo")),
-        world=WorldSizes(sft=16, rl=8, eval=8),
+    return DemoConfig(
+        out=str(out),
+        world=WorldSizes(sft=QUICK["sft_scenes"], rl=QUICK["rl_scenes"], eval=QUICK["eval_scenes"]),
         codebook_vocab=64,
         model=ModelConfig(hidden_size=64, num_layers=1),
-        sft=SFTConfig(steps=60, batch_size=8, lr=3e-3),
-        rl=RLConfig(steps=2, prompts_per_step=2, group_size=8, mini_batches=2, lr=1e-3),
+        sft=SFTConfig(steps=QUICK["sft_steps"], batch_size=16, lr=3e-3),
+        rl=RLConfig(steps=QUICK["rl_steps"], prompts_per_step=QUICK["prompts_per_step"], group_size=8, ppo_epochs=2, lr=1e-3),
         progress=False,
     )
-    return config, run_demo(config)
 
 
-def test_quick_demo_writes_every_artifact(quick_run):
-    config, summary = quick_run
+@pytest.fixture(scope="module")
+def quick_runs(tmp_path_factory):
+    """The same short demo twice: verl's SFT trainer, model merger and two PPO runs each time."""
+    from nord_verl.demo.pipeline import run_demo
+
+    runs = []
+    for name in ("first", "second"):
+        config = quick_config(tmp_path_factory.mktemp(name))
+        runs.append((config, run_demo(config)))
+    return runs
+
+
+def comparable(summary) -> dict:
+    """The summary without wall times and paths (every other number must be equal)."""
+    record = summary.to_json()
+    record.pop("timings")
+    record.pop("artifacts")
+    record["config"].pop("out")
+    for rows in record["training"].values():
+        for row in rows:
+            for key in [k for k in row if k.startswith("seconds_")]:
+                row.pop(key)
+    return record
+
+
+def test_quick_demo_writes_every_artifact(quick_runs):
+    config, summary = quick_runs[0]
     for name in ("report", "sft_loss", "rl_reward", "group_stats", "pdms", "cameras", "summary"):
         path = summary.artifacts[name]
         assert path and os.path.getsize(path) > 0, name
     record = json.loads(open(summary.artifacts["summary"]).read())
-    assert set(record["rl_logs"]) == {"grpo", "dr_grpo"}
+    assert set(record["training"]) == {"grpo", "dr_grpo"}
     report = open(summary.artifacts["report"]).read()
-    for row in ("constant velocity", "expert via codebook", "SFT + GRPO", "SFT + Dr. GRPO"):
+    for row in ("constant velocity", "expert via codebook", "SFT", "SFT + GRPO", "SFT + Dr. GRPO"):
         assert f"| {row} |" in report
-    for checkpoint in ("base", "nord", "sft", "grpo", "dr_grpo"):
+    for checkpoint in ("base", "nord", "sft"):
         assert os.path.isfile(f"{config.out}/model/{checkpoint}/config.json"), checkpoint
     samples = open(f"{config.out}/data/samples.jsonl").read().splitlines()
-    assert len(samples) == 32
+    assert len(samples) == sum(QUICK[k] for k in ("sft_scenes", "rl_scenes", "eval_scenes"))
     assert (summary.evals["expert"].pdms > 0.9) and (summary.evals["expert via codebook"].pdms > 0.8)
 
 
-def test_quick_demo_rewards_in_range_and_sft_learns(quick_run):
-    _, summary = quick_run
-    losses = summary.sft_losses
-    assert np.mean(losses[-5:]) < 0.8 * losses[0]
-    for logs in summary.rl_logs.values():
-        assert len(logs) == 2
-        for log in logs:
-            assert 0.0 <= log.reward_mean <= 1.0 and 0.0 <= log.driving_mean <= 1.0
-            assert all(0.0 <= m <= 1.0 for m in log.group_means)
-            assert all(0.0 <= s <= 1.0 for s in log.group_stds)
-            assert math.isfinite(log.pg_loss) and math.isfinite(log.ppo_kl)
+def test_quick_demo_trains_through_verl(quick_runs):
+    config, summary = quick_runs[0]
+    assert len(summary.sft_losses) == QUICK["sft_steps"]
+    assert np.mean(summary.sft_losses[-5:]) < 0.8 * summary.sft_losses[0]
+    for algorithm in ("grpo", "dr_grpo"):
+        rows = summary.training[algorithm]
+        assert [row["step"] for row in rows] == [1, 2]
+        for row in rows:
+            assert 0.0 <= row["reward"] <= 1.0 and 0.0 <= row["driving"] <= 1.0 and row["responses"] == 16
+        log = open(f"{config.out}/runs/{algorithm}.log").read()
+        assert "verl.trainer.main_ppo" in log and f"algorithm.adv_estimator={algorithm}" in log and "step:2" in log
+    assert "verl.trainer.sft_trainer" in open(f"{config.out}/runs/sft.log").read()
     for result in summary.evals.values():
         for key, value in result.row().items():
             assert 0.0 <= value <= 1.0, key
 
 
-def test_quick_demo_rl_changes_the_policy(quick_run):
-    _, summary = quick_run
-    for name, change in summary.policy_change.items():
-        # the SFT model must already give groups with unequal rewards, else RL has no signal
-        assert max(s for log in summary.rl_logs[name] for s in log.group_stds) > 0.0, name
-        assert change > 0.0, name
+def test_the_sft_row_is_verls_validation_and_equals_direct_generate(quick_runs):
+    _, summary = quick_runs[0]
+    checks = summary.checks
+    assert checks["sft_answers_compared"] == QUICK["eval_scenes"]
+    assert checks["sft_answers_differing_from_generate"] == 0
+    assert checks["sft_validation_pdms_grpo"] == checks["sft_validation_pdms_dr_grpo"] == summary.evals["SFT"].pdms
 
 
-def test_advantages_come_from_verl_registry():
-    import verl  # noqa: F401  loads the nord_verl plugin registrations
-
-    from nord_verl.demo.train import ALGORITHMS, compute_advantages
-
-    scores = torch.tensor([1.0, 0.0, 0.5, 0.5, 0.2, 0.4])
-    rewards = torch.zeros(6, 3)
-    rewards[:, -1] = scores
-    mask = torch.ones(6, 3)
-    index = np.array(["a", "a", "b", "b", "c", "c"], dtype=object)
-    dr = compute_advantages(ALGORITHMS["dr_grpo"], rewards, mask, index)
-    torch.testing.assert_close(dr[:, 0], torch.tensor([0.5, -0.5, 0.0, 0.0, -0.1, 0.1]))
-    grpo = compute_advantages(ALGORITHMS["grpo"], rewards, mask, index)
-    std_ab = torch.tensor([1.0, 0.0]).std()
-    torch.testing.assert_close(grpo[0, 0], 0.5 / (std_ab + 1e-6))
-    # the difficulty bias: a low-variance group gets the same advantage size as a high-variance one
-    torch.testing.assert_close(grpo[4, 0].abs(), grpo[0, 0].abs(), atol=1e-4, rtol=1e-4)
+def test_two_runs_with_one_seed_give_the_same_report(quick_runs):
+    (_, first), (_, second) = quick_runs
+    assert comparable(first) == comparable(second)
+    strip = lambda path: open(path).read().split("## Wall time")[0]
+    assert strip(first.artifacts["report"]) == strip(second.artifacts["report"])
 
 
 def test_cli_help_explains_every_option():
@@ -167,20 +180,23 @@ def test_cli_help_explains_every_option():
     args = parser.parse_args(["--quick", "--rl-steps", "3"])
     config = cli.config_from_args(args)
     assert config.rl.steps == 3 and config.world.sft == cli.QUICK["sft_scenes"]
+    assert config.codebook_vocab == 128 and config.rl.ppo_epochs == 2
 
 
 def test_bad_settings_name_the_field():
-    from nord_verl.demo.train import RLConfig, SFTConfig
+    from nord_verl.demo.pipeline import DemoConfig, RLConfig, SFTConfig
     from nord_verl.demo.world import WorldSizes
 
     with pytest.raises(ValueError, match="RLConfig.group_size"):
-        RLConfig(group_size=1)
-    with pytest.raises(ValueError, match="mini_batches"):
-        RLConfig(prompts_per_step=3, group_size=3, mini_batches=2)
+        RLConfig(group_size=0)
+    with pytest.raises(ValueError, match="RLConfig.ppo_epochs"):
+        RLConfig(ppo_epochs=0)
     with pytest.raises(ValueError, match="SFTConfig.steps"):
         SFTConfig(steps=0)
     with pytest.raises(ValueError, match="WorldSizes.eval"):
         WorldSizes(eval=0)
+    with pytest.raises(ValueError, match="DemoConfig.algorithms"):
+        DemoConfig(algorithms=("ppo",))
     with pytest.raises(ValueError, match="family"):
         make_scene(0, "roundabout")
 

@@ -37,6 +37,28 @@ def active() -> bool:
     return _active
 
 
+def registered() -> dict[str, bool]:
+    """``{"platform:cpu": ..., "rollout:hf": ...}``: what verl's registries hold of the backend, after ``import verl``."""
+    from verl.plugin.platform import PlatformRegistry
+    from verl.workers.rollout import base as rollout_base
+    from verl.workers.rollout.replica import RolloutReplicaRegistry
+
+    return {
+        f"platform:{PLATFORM_NAME}": PlatformRegistry.get(PLATFORM_NAME) is not None,
+        f"rollout:{ROLLOUT_NAME}": ROLLOUT_NAME in RolloutReplicaRegistry._registry
+        and (ROLLOUT_NAME, "async") in rollout_base._ROLLOUT_REGISTRY,
+    }
+
+
+def status() -> str:
+    """One line for ``nord-verl check``."""
+    if not requested():
+        return "off (VERL_PLATFORM=cpu switches it on: verl's trainers on CPU cores, docs/cpu_training.md)"
+    if not active():
+        return "requested by VERL_PLATFORM=cpu but not active in this process"
+    return f"on: platform {PLATFORM_NAME} (gloo), rollout {ROLLOUT_NAME}, engine device {os.environ.get('VERL_ENGINE_DEVICE')}"
+
+
 def _load_replica():
     from nord_verl.cpu_backend.hf_replica import HFReplica
 

@@ -43,7 +43,11 @@ class CPUDeviceModule(types.ModuleType):
 
     @staticmethod
     def is_available() -> bool:
-        return True
+        # What torch.cuda.is_available() says on a CPU. verl asks the device module only before
+        # accelerator-memory work (verl/utils/memory_utils.py: aggressive_empty_cache runs gc.collect()
+        # at every SFT epoch and worker start, memory logging) and for torch.load's map_location
+        # (verl/protocol.py), all of which should take their CPU branch here.
+        return False
 
     @staticmethod
     def device_count() -> int:

@@ -1,13 +1,15 @@
-"""The whole NoRD method in miniature: world -> codebook -> tiny VLA -> SFT -> GRPO vs Dr. GRPO.
+"""The whole NoRD method in miniature, trained by verl: world -> codebook -> tiny VLA -> SFT -> GRPO vs Dr. GRPO.
 
-:func:`run_demo` is what ``nord-verl demo`` runs; :class:`DemoConfig` holds every knob.
-Both RL runs start from the same SFT weights with the same seed, prompts and budget; they
-differ only in the advantage estimator and loss aggregation (see ``train.ALGORITHMS``).
+:func:`run_demo` is what ``nord-verl demo`` runs; :class:`DemoConfig` holds every knob. SFT is
+``verl.trainer.sft_trainer`` and both RL runs are ``verl.trainer.main_ppo`` on the NoRD CPU
+recipes (:mod:`nord_verl.demo.verl_runs`), from the same SFT checkpoint with the same seed,
+prompts and budget; they differ only in ``algorithm.adv_estimator``. Every number of the
+report is read from what verl logged (its ``file`` logger) and dumped (validation and rollout
+JSONL), except the fixed planners, which are scored directly.
 """
 
 from __future__ import annotations
 
-import copy
 import json
 import time
 import warnings
@@ -15,16 +17,20 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
 from tqdm.auto import tqdm
 
-from nord_verl.data.prompt import PromptConfig
-from nord_verl.demo.evaluate import EvalResult, SampledResult, constant_velocity, evaluate_planner, evaluate_policy, evaluate_sampled
-from nord_verl.demo.policy import answer_ids, encode_prompt
-from nord_verl.demo.train import ALGORITHMS, PolicyContext, RLConfig, RLStepLog, SFTConfig, run_rl, run_sft
+from nord_verl.demo.evaluate import EvalResult, constant_velocity, eval_from_validation, evaluate_planner, validation_answers
 from nord_verl.demo.world import DemoItem, WorldSizes, build_world, split_items
 
-FUTURE_TOKENS = 8  # NAVSIM: 8 tokens = 4 s (DESIGN.md)
+ALGORITHMS: dict[str, str] = {"grpo": "GRPO", "dr_grpo": "Dr. GRPO"}  # algorithm.adv_estimator -> name
+MAX_RESPONSE_TOKENS = 24  # data.max_response_length of recipes/navsim (8 TRAJ + 7 spaces + EOS, headroom)
+TIMING_KEYS = ("gen", "old_log_prob", "update_actor", "update_weights", "step")  # verl's timing_s/* per RL step
+
+
+def _check_positive(owner: str, **values: float) -> None:
+    for key, value in values.items():
+        if not value > 0:
+            raise ValueError(f"{owner}.{key} must be positive, got {value!r}")
 
 
 @dataclass(frozen=True)
@@ -33,6 +39,33 @@ class ModelConfig:
 
     hidden_size: int = 64
     num_layers: int = 2
+
+
+@dataclass(frozen=True)
+class SFTConfig:
+    """verl SFT of the random-init model on the small split (recipe nord_sft_navsim_cpu)."""
+
+    steps: int = 100
+    batch_size: int = 16
+    lr: float = 5e-3  # [1] AdamW peak, cosine; large because the tiny model starts from random weights
+
+    def __post_init__(self) -> None:
+        _check_positive("SFTConfig", steps=self.steps, batch_size=self.batch_size, lr=self.lr)
+
+
+@dataclass(frozen=True)
+class RLConfig:
+    """verl PPO runs from the SFT model (recipe nord_navsim_cpu); only the estimator differs between them."""
+
+    steps: int = 20
+    prompts_per_step: int = 8
+    group_size: int = 8  # NoRD: 8
+    lr: float = 1e-3  # [1] constant; the paper's 5e-6 is for a 3B model
+    ppo_epochs: int = 2  # optimizer steps per RL step, one mini-batch each: the second is off-policy, so the clip is live
+
+    def __post_init__(self) -> None:
+        _check_positive("RLConfig", steps=self.steps, prompts_per_step=self.prompts_per_step,
+                        group_size=self.group_size, lr=self.lr, ppo_epochs=self.ppo_epochs)
 
 
 @dataclass(frozen=True)
@@ -47,9 +80,7 @@ class DemoConfig:
     sft: SFTConfig = SFTConfig()
     rl: RLConfig = RLConfig()
     algorithms: tuple[str, ...] = ("grpo", "dr_grpo")
-    # torch intra-op threads. The model is tiny, so one thread loses little; on a busy
-    # machine two spinning OpenMP threads were measured up to 30x slower than one.
-    threads: int = 1
+    threads: int = 1  # torch threads per process: verl's processes take turns on the cores
     progress: bool = True
 
     def __post_init__(self) -> None:
@@ -58,6 +89,7 @@ class DemoConfig:
             raise ValueError(f"DemoConfig.algorithms: unknown {unknown}; choose from {sorted(ALGORITHMS)}")
         if self.codebook_vocab < 8 or self.codebook_vocab > 9999:
             raise ValueError(f"DemoConfig.codebook_vocab must be in [8, 9999] (TRAJ_dddd), got {self.codebook_vocab}")
+        _check_positive("DemoConfig", threads=self.threads)
 
 
 @dataclass
@@ -68,10 +100,9 @@ class DemoSummary:
     timings: dict[str, float]
     sft_losses: list[float]
     evals: dict[str, EvalResult]
-    sampled: dict[str, SampledResult]  # per policy: 8 samples per eval scene at temperature 1.0
-    rl_logs: dict[str, list[RLStepLog]]
-    policy_change: dict[str, float]  # mean |Δθ| from the SFT weights, per algorithm
-    codebook: dict = field(default_factory=dict)  # the codebook's build metadata
+    training: dict[str, list[dict]]  # per algorithm: one row per RL step, from verl's logs and rollout dumps
+    checks: dict[str, float]  # consistency checks of the verl path (see docs/demo.md)
+    codebook: dict = field(default_factory=dict)
     artifacts: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict:
@@ -80,9 +111,8 @@ class DemoSummary:
             "timings": self.timings,
             "sft_losses": self.sft_losses,
             "evals": {k: asdict(v) for k, v in self.evals.items()},
-            "sampled": {k: asdict(v) for k, v in self.sampled.items()},
-            "rl_logs": {k: [asdict(s) for s in v] for k, v in self.rl_logs.items()},
-            "policy_change": self.policy_change,
+            "training": self.training,
+            "checks": self.checks,
             "codebook": self.codebook,
             "artifacts": self.artifacts,
         }
@@ -104,80 +134,62 @@ def build_codebook(items: list[DemoItem], vocab_size: int, path: Path, seed: int
     return codebook
 
 
-def prepare_policy(root: Path, config: DemoConfig, codebook_path: Path) -> tuple[PolicyContext, object]:
-    """Random-init tiny Qwen2.5-VL -> checkpoint preparation (TRAJ tokens, Hewitt init) -> loaded model."""
-    from transformers import AutoProcessor, Qwen2_5_VLForConditionalGeneration
-
+def prepare_model(root: Path, config: DemoConfig, codebook_path: Path) -> Path:
+    """Random-init tiny Qwen2.5-VL -> checkpoint preparation (TRAJ tokens, Hewitt init, codebook record)."""
     from nord_verl.model.checkpoint import prepare_checkpoint
     from nord_verl.model.tiny import save_tiny_qwen2_5_vl
 
     base = save_tiny_qwen2_5_vl(root / "base", seed=config.seed, hidden_size=config.model.hidden_size, num_layers=config.model.num_layers)
     prepared = root / "nord"
     prepare_checkpoint(base, prepared, vocab_size=config.codebook_vocab, codebook_path=codebook_path, seed=config.seed, progress=config.progress)
-    processor = AutoProcessor.from_pretrained(prepared)
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(prepared)
-    model.eval()
-    tokenizer = processor.tokenizer
-    vision_tokens = ("<|vision_start|>", "<|vision_end|>", "<|image_pad|>", "<|video_pad|>")
-    padding_rows = range(len(tokenizer), model.get_input_embeddings().weight.shape[0])
-    policy = PolicyContext(
-        model=model,
-        pad_id=tokenizer.pad_token_id,
-        eos_id=tokenizer.eos_token_id,
-        image_token_id=model.config.image_token_id,
-        max_new_tokens=2 * FUTURE_TOKENS,  # 8 tokens, 7 separating spaces, EOS
-        suppressed_ids=tuple(tokenizer.convert_tokens_to_ids(list(vision_tokens))) + tuple(padding_rows),
-    )
-    return policy, processor
+    return prepared
 
 
-def make_scorer(items: list[DemoItem], tokenizer, codebook, prompt_config):
-    """``score_group(item_index, responses) -> list[reward dict]`` on the real NoRD reward path.
+def write_parquet(items: list[DemoItem], root: Path, prompt_config, progress: bool) -> dict[str, list[str]]:
+    """The verl inputs: SFT rows of the SFT split, RL rows of the RL split, RL rows of the eval split (validation)."""
+    from nord_verl.data.parquet import WriterConfig, write_rl_parquet, write_sft_parquet
 
-    Each item becomes the verl RL row the parquet writer would store (``rl_row``); the
-    reward gets that row's ``data_source``, ``reward_model.ground_truth`` and
-    ``extra_info``, and the responses decoded with ``skip_special_tokens=True``, as verl's
-    reward loop hands them to ``compute_score``.
+    writer = WriterConfig(progress=progress)
+    split = lambda name: [item.sample for item in split_items(items, name)]
+    written = {
+        "sft_train": write_sft_parquet(split("sft"), root, "sft_train", prompt=prompt_config, writer=writer),
+        "sft_val": write_sft_parquet(split("eval"), root, "sft_val", prompt=prompt_config, writer=writer),
+        "rl_train": write_rl_parquet(split("rl"), root, "rl_train", prompt=prompt_config, writer=writer),
+        "rl_val": write_rl_parquet(split("eval"), root, "rl_val", prompt=prompt_config, writer=writer),
+    }
+    return {name: [str(Path(p).resolve()) for p in result.shards] for name, result in written.items()}
+
+
+def training_rows(records: list[dict], rollout_dir: Path, vocab_size: int) -> list[dict]:
+    """One row per RL step: verl's logged timings; the reward and its components from verl's rollout dump.
+
+    verl's own ``critic/score/mean`` is the same mean summed in float32 in the order rollouts
+    finished; the dump gives it exactly, in any order.
     """
-    from nord_verl.data.parquet import rl_row
-    from nord_verl.data.prompt import image_entry
-    from nord_verl.rewards.nord_reward import nord_rewards
+    from nord_verl.analysis.reward_curves import reward_curves
 
-    rows = [
-        rl_row(item.sample, [image_entry(image, prompt_config) for image in item.sample.images], prompt_config, i, item.split, codebook)
-        for i, item in enumerate(items)
-    ]
-
-    def score_group(index: int, responses: list[list[int]]) -> list[dict]:
-        row = rows[index]
-        texts = tokenizer.batch_decode(responses, skip_special_tokens=True)
-        results = nord_rewards(row["data_source"], texts, row["reward_model"]["ground_truth"], row["extra_info"], codebook)
-        return [{**r, "text": t} for r, t in zip(results, texts)]
-
-    return score_group
-
-
-def _save_checkpoint(model: torch.nn.Module, processor, path: Path) -> None:
-    """A Hugging Face checkpoint (model, tokenizer, processor), loadable like the prepared one."""
-    model.save_pretrained(path)
-    processor.save_pretrained(path)
-
-
-def _mean_abs_change(model: torch.nn.Module, reference: dict[str, torch.Tensor]) -> float:
-    total, count = 0.0, 0
-    for name, param in model.state_dict().items():
-        total += float((param - reference[name]).abs().sum())
-        count += param.numel()
-    return total / count
+    curves = {row.step: row for row in reward_curves(rollout_dir, "navsim", vocab_size, progress=False)}
+    rows = []
+    for record in records:
+        data = record["data"]
+        if "training/global_step" not in data:
+            continue
+        step = int(data["training/global_step"])
+        row = {"step": step, **{f"seconds_{key}": float(data[f"timing_s/{key}"]) for key in TIMING_KEYS if f"timing_s/{key}" in data}}
+        if step in curves:
+            row.update({key: value for key, value in curves[step].to_dict().items() if key != "step"})
+        rows.append(row)
+    return rows
 
 
 def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     """Run every stage, write the report under ``config.out``; returns the summary."""
+    from nord_verl.data.prompt import PromptConfig
+    from nord_verl.demo import verl_runs
+    from nord_verl.demo.policy import greedy_answers
     from nord_verl.demo.report import write_report
 
-    torch.set_num_threads(config.threads)
-    torch.manual_seed(config.seed)
-    root = Path(config.out)
+    root = Path(config.out).resolve()
     root.mkdir(parents=True, exist_ok=True)
     timings: dict[str, float] = {}
     clock = time.perf_counter()
@@ -195,15 +207,12 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     codebook_path.parent.mkdir(parents=True, exist_ok=True)
     codebook = build_codebook(items, config.codebook_vocab, codebook_path, config.seed, config.progress)
     lap("codebook")
-    policy, processor = prepare_policy(root / "model", config, codebook_path)
+    prepared = prepare_model(root / "model", config, codebook_path)
     prompt_config = PromptConfig(vocab_size=config.codebook_vocab, codebook_path=str(codebook_path))
-    prompts = [encode_prompt(processor, item.sample, prompt_config, codebook) for item in tqdm(items, desc="prompts", disable=not config.progress)]
-    lap("model_and_prompts")
+    files = write_parquet(items, root / "data" / "parquet", prompt_config, config.progress)
+    lap("model_and_data")
 
-    splits = {s: [i for i, item in enumerate(items) if item.split == s] for s in ("sft", "rl", "eval")}
     eval_items = split_items(items, "eval")
-    eval_prompts = [prompts[i] for i in splits["eval"]]
-    eval_scorer = make_scorer(eval_items, processor.tokenizer, codebook, prompt_config)
     evals: dict[str, EvalResult] = {
         "constant velocity": evaluate_planner(eval_items, constant_velocity),
         "expert": evaluate_planner(eval_items, lambda item: item.sample.future_poses),
@@ -211,35 +220,57 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     }
     lap("baselines")
 
-    sft_prompts = [prompts[i] for i in splits["sft"]]
-    sft_answers = [answer_ids(processor.tokenizer, items[i].sample, prompt_config, codebook) for i in splits["sft"]]
-    sft_losses = run_sft(policy, sft_prompts, sft_answers, config.sft, config.seed, config.progress)
+    runs = root / "runs"
+    bar = tqdm(total=config.sft.steps, desc="SFT (verl.trainer.sft_trainer)", disable=not config.progress)
+    sft = verl_runs.run_logged(
+        "SFT",
+        verl_runs.sft_command(files["sft_train"], files["sft_val"], prepared, runs / "sft", config.sft.steps,
+                              config.sft.batch_size, config.sft.lr, config.seed),
+        runs / "sft.log", runs / "sft_metrics.jsonl", config.threads, bar.update,
+    )
+    bar.close()
+    sft_model = root / "model" / "sft"
+    verl_runs.run_logged("merge", verl_runs.merge_command(verl_runs.last_saved_step(runs / "sft"), sft_model),
+                         runs / "merge.log", runs / "merge_metrics.jsonl", config.threads)
+    verl_runs.copy_codebook_record(prepared, sft_model)
+    sft_losses = [float(r["data"]["train/loss"]) for r in sft.records() if "train/loss" in r["data"]]
     lap("sft")
-    evals["SFT"], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc="eval SFT", progress=config.progress)
-    sampled = {"SFT": evaluate_sampled(policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc="sampled SFT", progress=config.progress)}
-    lap("eval_sft")
-    sft_state = copy.deepcopy(policy.model.state_dict())
-    _save_checkpoint(policy.model, processor, root / "model" / "sft")
 
-    rl_items = split_items(items, "rl")
-    rl_prompts = [prompts[i] for i in splits["rl"]]
-    rl_scorer = make_scorer(rl_items, processor.tokenizer, codebook, prompt_config)
-    rl_logs: dict[str, list[RLStepLog]] = {}
-    policy_change: dict[str, float] = {}
-    for name in config.algorithms:
-        spec = ALGORITHMS[name]
-        policy.model.load_state_dict(sft_state)
-        torch.manual_seed(config.seed)
-        rl_logs[name] = run_rl(policy, spec, rl_prompts, rl_scorer, config.rl, config.seed, config.progress)
-        lap(f"rl_{name}")
-        policy_change[name] = _mean_abs_change(policy.model, sft_state)
-        _save_checkpoint(policy.model, processor, root / "model" / name)
-        label = f"SFT + {spec.name}"
-        evals[label], _ = evaluate_policy(policy, eval_prompts, eval_scorer, config.seed, desc=f"eval {spec.name}", progress=config.progress)
-        sampled[label] = evaluate_sampled(
-            policy, eval_prompts, eval_scorer, config.seed, config.rl.group_size, config.rl.temperature, desc=f"sampled {spec.name}", progress=config.progress
+    rl_results = {}
+    for algorithm in config.algorithms:
+        name = ALGORITHMS[algorithm]
+        bar = tqdm(total=config.rl.steps, desc=f"{name} (verl.trainer.main_ppo)", disable=not config.progress)
+        rl_results[algorithm] = verl_runs.run_logged(
+            name,
+            verl_runs.rl_command(algorithm, files["rl_train"], files["rl_val"], sft_model, runs / algorithm,
+                                 steps=config.rl.steps, prompts_per_step=config.rl.prompts_per_step,
+                                 ppo_epochs=config.rl.ppo_epochs, group_size=config.rl.group_size, lr=config.rl.lr,
+                                 codebook=codebook_path, vocab_size=config.codebook_vocab, seed=config.seed),
+            runs / f"{algorithm}.log", runs / f"{algorithm}_metrics.jsonl", config.threads, bar.update,
         )
-        lap(f"eval_{name}")
+        bar.close()
+        lap(f"rl_{algorithm}")
+
+    training: dict[str, list[dict]] = {}
+    checks: dict[str, float] = {}
+    for algorithm, result in rl_results.items():
+        validation = runs / algorithm / "validation"
+        evals.setdefault("SFT", eval_from_validation(validation / "0.jsonl"))
+        evals[f"SFT + {ALGORITHMS[algorithm]}"] = eval_from_validation(validation / f"{config.rl.steps}.jsonl")
+        training[algorithm] = training_rows(result.records(), runs / algorithm / "rollouts", config.codebook_vocab)
+    if rl_results:
+        # verl's validation of the SFT model (step 0 of each run) against transformers' greedy generate.
+        first = next(iter(rl_results))
+        answers = validation_answers(runs / first / "validation" / "0.jsonl")
+        direct = greedy_answers(sft_model, [item.sample for item in eval_items], prompt_config, codebook,
+                                max_new_tokens=MAX_RESPONSE_TOKENS)
+        checks["sft_answers_compared"] = len(direct)
+        checks["sft_answers_differing_from_generate"] = sum(answers[token]["output"] != text for token, text in direct.items())
+        for algorithm in rl_results:
+            other = eval_from_validation(runs / algorithm / "validation" / "0.jsonl")
+            checks[f"sft_validation_pdms_{algorithm}"] = other.pdms
+        lap("checks")
+    evals = {k: evals[k] for k in ("constant velocity", "expert", "expert via codebook", "SFT", *[f"SFT + {ALGORITHMS[a]}" for a in config.algorithms]) if k in evals}
     timings["total"] = time.perf_counter() - start
 
     summary = DemoSummary(
@@ -247,9 +278,8 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         timings=timings,
         sft_losses=sft_losses,
         evals=evals,
-        sampled=sampled,
-        rl_logs=rl_logs,
-        policy_change=policy_change,
+        training=training,
+        checks=checks,
         codebook=dict(codebook.metadata),
     )
     summary.artifacts = write_report(root, summary)

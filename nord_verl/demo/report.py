@@ -1,10 +1,10 @@
-"""The demo report: ``report.md`` plus PNG plots (matplotlib, Agg backend).
+"""The demo report: ``report.md`` plus PNG plots (matplotlib, Agg backend), from what verl logged and dumped.
 
-Plots: ``sft_loss.png`` (SFT cross-entropy per step), ``rl_reward.png`` (mean NoRD reward and
-mean PDMS of the rollouts per RL step, one line per algorithm), ``group_stats.png`` (group
-mean vs group std of every rollout group, and advantage size vs group std, coloured by
-step: NoRD's difficulty-bias picture) and ``pdms.png`` (the PDMS table as bars). ``cameras.png`` shows the three views of a few
-eval scenes, so a reader sees what the model sees.
+Plots: ``sft_loss.png`` (verl's SFT ``train/loss`` per step), ``rl_reward.png`` (per RL step and
+algorithm: mean reward, format rate, 8-token rate and mean PDMS of the rollouts),
+``group_stats.png`` (group mean vs group std of every rollout group, and the advantage each
+estimator gives it, coloured by step: NoRD's difficulty-bias picture), ``pdms.png`` (the PDMS
+table as bars) and ``cameras.png`` (the three views of a few eval scenes: what the model sees).
 """
 
 from __future__ import annotations
@@ -25,11 +25,14 @@ TABLE_COLUMNS: tuple[tuple[str, str], ...] = (
     ("length_rate", "8 tokens"),
     ("reward", "reward r"),
 )
+CAMERA_LABELS = (("front_left", "front-left"), ("front", "front"), ("front_right", "front-right"))
+CURVES = (("reward", "mean reward r"), ("format_rate", "format rate (r_f = 0.25)"),
+          ("length_rate", "8-token rate (r_l = 0.25)"), ("driving", "mean PDMS of the rollouts"))
 
 
 def pdms_table(evals: dict) -> str:
     """Markdown table of the eval results (values x 100, as NAVSIM reports them)."""
-    head = "| planner | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
+    head = "| policy (eval split, temperature 0.01) | " + " | ".join(label for _, label in TABLE_COLUMNS) + " |"
     rule = "|---|" + "---:|" * len(TABLE_COLUMNS)
     rows = [head, rule]
     for name, result in evals.items():
@@ -38,71 +41,97 @@ def pdms_table(evals: dict) -> str:
     return "\n".join(rows)
 
 
-def sampled_table(sampled: dict) -> str:
-    """Markdown table of the sampled evaluation (values x 100)."""
-    rows = ["| policy | mean PDMS | best-of-N PDMS | mean reward r | N tokens |", "|---|---:|---:|---:|---:|"]
-    for name, result in sampled.items():
-        rows.append(f"| {name} | {100 * result.pdms_mean:.2f} | {100 * result.pdms_best_of_n:.2f} | {100 * result.reward_mean:.2f} | {100 * result.length_rate:.2f} |")
+def training_table(training: dict, names: dict[str, str]) -> str:
+    """Markdown table: first and last step of each RL run (rollout means x 100, seconds per step)."""
+    rows = ["| algorithm | step | reward r | format | 8 tokens | PDMS (rollouts) | s / step | gen | old log-prob | update | weight sync |",
+            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    for key, steps in training.items():
+        for row in (steps[0], steps[-1]) if len(steps) > 1 else steps:
+            seconds = [row.get(f"seconds_{k}", float("nan")) for k in ("step", "gen", "old_log_prob", "update_actor", "update_weights")]
+            rows.append(f"| {names[key]} | {row['step']} | {100 * row['reward']:.2f} | {100 * row.get('format_rate', float('nan')):.1f} | "
+                        f"{100 * row.get('length_rate', float('nan')):.1f} | {100 * row.get('driving', float('nan')):.2f} | "
+                        + " | ".join(f"{s:.2f}" for s in seconds) + " |")
     return "\n".join(rows)
+
+
+def group_advantages(rollout_dir: Path, algorithm: str):
+    """(step, group mean, group std, mean |advantage|) per rollout group, advantages from verl's registry."""
+    import torch
+    from omegaconf import OmegaConf
+    from verl.trainer.ppo.core_algos import get_adv_estimator_fn
+
+    from nord_verl.analysis.difficulty import group_stats
+    from nord_verl.analysis.rollouts import read_rollouts
+
+    table = read_rollouts(rollout_dir, field="score", progress=False)
+    stats = group_stats(table)
+    rewards = torch.tensor(table.reward, dtype=torch.float32)[:, None]  # [R, 1]: the reward on the last token
+    config = OmegaConf.create({"adv_estimator": algorithm, "norm_adv_by_std_in_grpo": True})
+    advantages, _ = get_adv_estimator_fn(algorithm)(
+        token_level_rewards=rewards, response_mask=torch.ones_like(rewards),
+        index=np.asarray([str(g) for g in table.group], dtype=object), config=config)
+    size = np.bincount(table.group)
+    abs_adv = np.bincount(table.group, weights=advantages[:, 0].abs().numpy()) / size
+    return stats.step, stats.mean, stats.std, abs_adv
 
 
 def _plot_sft(path: Path, losses: list[float]) -> None:
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(5, 3.2))
+    fig, ax = plt.subplots(figsize=(6, 3.6))
     ax.plot(np.arange(1, len(losses) + 1), losses, color="tab:gray")
     ax.set_xlabel("SFT step")
-    ax.set_ylabel("cross-entropy (answer tokens)")
-    ax.set_yscale("log")
+    ax.set_ylabel("train/loss (answer tokens)")
+    ax.set_ylim(bottom=0)
     ax.grid(alpha=0.3)
+    ax.set_title("verl.trainer.sft_trainer")
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def _plot_rewards(path: Path, rl_logs: dict, names: dict[str, str]) -> None:
+def _plot_training(path: Path, training: dict, names: dict[str, str]) -> None:
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
-    for key, logs in rl_logs.items():
-        steps = [log.step + 1 for log in logs]
-        axes[0].plot(steps, [log.reward_mean for log in logs], marker=".", label=names[key])
-        axes[1].plot(steps, [log.driving_mean for log in logs], marker=".", label=names[key])
-    axes[0].set_ylabel("mean reward r (rollouts)")
-    axes[1].set_ylabel("mean PDMS (rollouts)")
-    for ax in axes:
+    fig, axes = plt.subplots(1, len(CURVES), figsize=(4.2 * len(CURVES), 3.4))
+    for ax, (key, label) in zip(axes, CURVES):
+        for algorithm, rows in training.items():
+            present = [r for r in rows if key in r]
+            ax.plot([r["step"] for r in present], [r[key] for r in present], marker=".", label=names[algorithm])
         ax.set_xlabel("RL step")
+        ax.set_title(label, fontsize=10)
         ax.grid(alpha=0.3)
-        ax.legend()
+        ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
 
-def _plot_group_stats(path: Path, rl_logs: dict, names: dict[str, str]) -> None:
+def _plot_group_stats(path: Path, groups: dict, names: dict[str, str]) -> None:
     import matplotlib.pyplot as plt
+    from matplotlib.cm import ScalarMappable
+    from matplotlib.colors import Normalize
 
-    columns = max(len(rl_logs), 1)
-    fig, axes = plt.subplots(2, columns, figsize=(4.5 * columns, 7.0), squeeze=False)
-    for column, (key, logs) in enumerate(rl_logs.items()):
-        means = np.concatenate([log.group_means for log in logs])
-        stds = np.concatenate([log.group_stds for log in logs])
-        scale = np.concatenate([log.group_abs_advantages for log in logs])
-        steps = np.concatenate([[log.step + 1] * len(log.group_means) for log in logs])
+    columns = max(len(groups), 1)
+    fig, axes = plt.subplots(2, columns, figsize=(4.6 * columns + 1.2, 7.4), squeeze=False)
+    last_step = max((int(g[0].max()) for g in groups.values()), default=1)
+    norm = Normalize(vmin=1, vmax=max(last_step, 2))
+    for column, (algorithm, (step, mean, std, abs_adv)) in enumerate(groups.items()):
         top, bottom = axes[0, column], axes[1, column]
-        points = top.scatter(means, stds, c=steps, cmap="viridis", s=14)
+        top.scatter(mean, std, c=step, cmap="viridis", norm=norm, s=14)
         top.set_xlabel("group mean reward")
         top.set_ylabel("group std of reward")
-        top.set_title(names[key])
         top.set_xlim(-0.02, 1.02)
-        fig.colorbar(points, ax=top, label="RL step")
-        points = bottom.scatter(stds, scale, c=steps, cmap="viridis", s=14)
+        top.set_title(f"{names[algorithm]}: group mean vs std", fontsize=10)
+        bottom.scatter(std, abs_adv, c=step, cmap="viridis", norm=norm, s=14)
         bottom.set_xlabel("group std of reward")
         bottom.set_ylabel("mean |advantage| in the group")
-        fig.colorbar(points, ax=bottom, label="RL step")
+        bottom.set_title(f"{names[algorithm]}: advantage size vs group std", fontsize=10)
         for ax in (top, bottom):
             ax.grid(alpha=0.3)
-    fig.tight_layout()
+    fig.tight_layout(rect=(0, 0, 0.9, 1))
+    colour_axis = fig.add_axes((0.92, 0.12, 0.015, 0.76))
+    fig.colorbar(ScalarMappable(norm=norm, cmap="viridis"), cax=colour_axis, label="RL step")
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -112,10 +141,12 @@ def _plot_pdms(path: Path, evals: dict) -> None:
 
     names = list(evals)
     values = [100 * evals[n].pdms for n in names]
-    fig, ax = plt.subplots(figsize=(6, 3.2))
-    bars = ax.barh(names, values, color=["0.7"] * 3 + ["tab:blue", "tab:orange", "tab:green"][: len(names) - 3])
+    colours = ["0.7" if n in ("constant velocity", "expert", "expert via codebook") else c
+               for n, c in zip(names, ["tab:blue"] * 3 + ["tab:blue", "tab:orange", "tab:green"])]
+    fig, ax = plt.subplots(figsize=(6.4, 3.4))
+    bars = ax.barh(names, values, color=colours)
     ax.bar_label(bars, fmt="%.1f", padding=2)
-    ax.set_xlabel("PDMS on the eval split")
+    ax.set_xlabel("PDMS on the eval split (x 100)")
     ax.set_xlim(0, 112)
     ax.invert_yaxis()
     fig.tight_layout()
@@ -123,16 +154,21 @@ def _plot_pdms(path: Path, evals: dict) -> None:
     plt.close(fig)
 
 
-def _plot_cameras(path: Path, image_rows: list[tuple[str, list[str]]]) -> None:
+def _plot_cameras(path: Path, rows: list[tuple[str, dict[str, str]]]) -> None:
     import matplotlib.pyplot as plt
     from PIL import Image
 
-    fig, axes = plt.subplots(len(image_rows), 1, figsize=(7, 1.3 * len(image_rows)), squeeze=False)
-    for ax, (title, paths) in zip(axes[:, 0], image_rows):
-        ax.imshow(np.concatenate([np.asarray(Image.open(p)) for p in paths], axis=1))
-        ax.set_title(title, fontsize=8)
-        ax.axis("off")
-    fig.tight_layout()
+    fig, axes = plt.subplots(len(rows), len(CAMERA_LABELS), figsize=(12, 2.6 * len(rows)), squeeze=False)
+    for r, (title, images) in enumerate(rows):
+        for c, (camera, label) in enumerate(CAMERA_LABELS):
+            ax = axes[r, c]
+            ax.imshow(np.asarray(Image.open(images[camera])), interpolation="nearest")
+            ax.set_xticks([])
+            ax.set_yticks([])
+            ax.set_title(label if r == 0 else "", fontsize=10)
+            if c == 0:
+                ax.set_ylabel(title, fontsize=8, rotation=0, ha="right", va="center", labelpad=8)
+    fig.tight_layout(w_pad=1.2, h_pad=0.8)
     fig.savefig(path, dpi=110)
     plt.close(fig)
 
@@ -142,78 +178,68 @@ def write_report(root: Path, summary) -> dict[str, str]:
     import matplotlib
 
     matplotlib.use("Agg")
-    from nord_verl.demo.train import ALGORITHMS
+    from nord_verl.demo.pipeline import ALGORITHMS
 
-    names = {key: ALGORITHMS[key].name for key in summary.rl_logs}
-    artifacts = {
-        "sft_loss": root / "sft_loss.png",
-        "rl_reward": root / "rl_reward.png",
-        "group_stats": root / "group_stats.png",
-        "pdms": root / "pdms.png",
-        "cameras": root / "cameras.png",
-        "report": root / "report.md",
-    }
+    names = {key: ALGORITHMS[key] for key in summary.training}
+    artifacts = {name: root / f"{name}.png" for name in ("sft_loss", "rl_reward", "group_stats", "pdms", "cameras")}
+    artifacts["report"] = root / "report.md"
     _plot_sft(artifacts["sft_loss"], summary.sft_losses)
-    _plot_rewards(artifacts["rl_reward"], summary.rl_logs, names)
-    _plot_group_stats(artifacts["group_stats"], summary.rl_logs, names)
+    _plot_training(artifacts["rl_reward"], summary.training, names)
+    _plot_group_stats(artifacts["group_stats"], {key: group_advantages(root / "runs" / key / "rollouts", key) for key in summary.training}, names)
     _plot_pdms(artifacts["pdms"], summary.evals)
     samples = [json.loads(line) for line in (root / "data" / "samples.jsonl").read_text().splitlines()]
     eval_samples = [s for s in samples if s["meta"]["split"] == "eval"][:4]
-    _plot_cameras(
-        artifacts["cameras"],
-        [(f"{s['meta']['family']} (command: {s['command']}, {s['velocity'][0]:.1f} m/s)", [s["images"][c]["path"] for c in ("front_left", "front", "front_right")]) for s in eval_samples],
-    )
-    rl = summary.config["rl"]
+    _plot_cameras(artifacts["cameras"], [
+        (f"{s['meta']['family']}\n{s['command']}, {s['velocity'][0]:.1f} m/s",
+         {camera: s["images"][camera]["path"] for camera, _ in CAMERA_LABELS}) for s in eval_samples])
+    config = summary.config
+    rl, sft, world, book = config["rl"], config["sft"], config["world"], summary.codebook
     timing_rows = "\n".join(f"| {k} | {v:.1f} |" for k, v in summary.timings.items())
-    change_rows = "\n".join(f"| {names[k]} | {v:.3e} |" for k, v in summary.policy_change.items())
-    world = summary.config["world"]
-    book = summary.codebook
+    check_rows = "\n".join(f"| {k} | {v:.6g} |" for k, v in summary.checks.items())
     text = f"""# nord-verl demo report
 
 Synthetic world: {world['sft']} SFT / {world['rl']} RL / {world['eval']} eval scenes,
-codebook of {summary.config['codebook_vocab']} TRAJ tokens ({book.get('n_disc_tokens')} k-disc,
+codebook of {config['codebook_vocab']} TRAJ tokens ({book.get('n_disc_tokens')} k-disc,
 {book.get('n_farthest_point_tokens')} farthest-point, from {book.get('n_segments')} expert segments), tiny Qwen2.5-VL
-(hidden {summary.config['model']['hidden_size']}, {summary.config['model']['num_layers']} layers, random init).
-SFT: {summary.config['sft']['steps']} steps of batch {summary.config['sft']['batch_size']}.
-RL: {rl['steps']} steps x {rl['prompts_per_step']} prompts x group {rl['group_size']},
-temperature {rl['temperature']}, lr {rl['lr']}, clip low/high {rl['clip_ratio_low']}/{rl['clip_ratio_high']},
-{rl['mini_batches']} mini-batches per step, seed {summary.config['seed']}.
+(hidden {config['model']['hidden_size']}, {config['model']['num_layers']} layers, random init).
+SFT: `verl.trainer.sft_trainer`, {sft['steps']} steps of batch {sft['batch_size']}, lr {sft['lr']}.
+RL: `verl.trainer.main_ppo` on the CPU backend, {rl['steps']} steps x {rl['prompts_per_step']} prompts x group
+{rl['group_size']}, lr {rl['lr']}, {rl['ppo_epochs']} PPO epochs over one mini-batch per step, seed {config['seed']};
+everything else is the NoRD NAVSIM recipe. The runs differ only in `algorithm.adv_estimator`.
 
-## PDMS on the eval split (x 100; temperature 0.01, one response per scene)
+## PDMS on the eval split (x 100; verl validation, temperature 0.01, one response per scene)
 
 {pdms_table(summary.evals)}
 
 Malformed responses score 0 on every metric. "expert via codebook" is the expert after
 encoding to TRAJ tokens and decoding: what perfect imitation of the expert scores with
-this codebook.
+this codebook. The SFT row is verl's validation before the first RL step.
 
 ![PDMS](pdms.png)
 
-## The same policies sampled as in RL ({rl['group_size']} responses per eval scene, temperature {rl['temperature']})
+## Training curves (from verl's metrics and rollout dumps)
 
-{sampled_table(summary.sampled)}
-
-RL optimises exactly this distribution. Greedy decoding (the table above) reads only its
-mode, so it can move much less than these numbers.
-
-## Training curves
+{training_table(summary.training, names)}
 
 ![SFT loss](sft_loss.png)
 
-![RL reward](rl_reward.png)
+![RL rollouts](rl_reward.png)
 
 Top: group mean vs group std of the reward of every RL rollout group. Bottom: the size
-of the advantages each group received. GRPO divides by the group std, so a near-unanimous
-group is pushed as hard as a high-variance one; Dr. GRPO's advantages grow with the
-spread of the group (NoRD section 3, difficulty bias):
+of the advantages each estimator gives that group. GRPO divides by the group std, so a
+near-unanimous group is pushed as hard as a high-variance one; Dr. GRPO's advantages grow
+with the spread of the group (NoRD section 3, difficulty bias):
 
 ![group statistics](group_stats.png)
 
-Mean absolute weight change from the SFT model after RL:
+## Checks of the verl path
 
-| algorithm | mean abs change |
+| check | value |
 |---|---:|
-{change_rows}
+{check_rows}
+
+`sft_answers_differing_from_generate`: eval scenes where verl's validation answer of the SFT
+model differs from transformers' greedy `generate` with the processor's full inputs.
 
 ## What the model sees
 

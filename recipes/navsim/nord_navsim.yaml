@@ -1,8 +1,7 @@
 # NoRD RL post-training on NAVSIM with verl (paper §4 "Implementation" and Supp. "RL Finetuning").
-# Extends verl's ppo_trainer.yaml; every key here overrides or adds to it.
-# Launch: recipes/navsim/run_nord_navsim.sh (or python3 -m verl.trainer.main_ppo
-#   --config-path $PWD/recipes/navsim --config-name nord_navsim [overrides]; Hydra resolves a relative path against verl's package).
-# Switch Dr. GRPO -> GRPO (std-normalised advantages) with algorithm.adv_estimator=grpo.
+# verl's ppo_trainer.yaml plus the method's settings in recipe/nord_navsim.yaml. Launch: recipes/navsim/run_nord_navsim.sh
+# (or python3 -m verl.trainer.main_ppo --config-path $PWD/recipes/navsim --config-name nord_navsim [overrides]; the path must be absolute).
+# On a CPU machine: nord_navsim_cpu.yaml (docs/cpu_training.md).
 
 hydra:
   # Find verl's own configs (ppo_trainer and its component folders) inside the installed package.

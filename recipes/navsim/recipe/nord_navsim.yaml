@@ -1,10 +1,8 @@
 # @package _global_
 # NoRD RL post-training on NAVSIM with verl (paper §4 "Implementation" and Supp. "RL Finetuning").
-# Applied over verl's ppo_trainer.yaml by nord_navsim.yaml (GPU) and nord_navsim_cpu.yaml (CPU); every key here overrides or adds to it.
-# Launch: recipes/navsim/run_nord_navsim.sh (or python3 -m verl.trainer.main_ppo
-#   --config-path $PWD/recipes/navsim --config-name nord_navsim [overrides]; Hydra resolves a relative path against verl's package).
+# The method's settings, applied over verl's ppo_trainer.yaml by nord_navsim.yaml (GPU, the paper's scale) and
+# nord_navsim_cpu.yaml (CPU, nord_verl's CPU backend); every key here overrides or adds to verl's.
 # Switch Dr. GRPO -> GRPO (std-normalised advantages) with algorithm.adv_estimator=grpo.
-
 
 # Dataset, prompt and batch settings.
 data:

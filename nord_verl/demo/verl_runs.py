@@ -1,0 +1,192 @@
+"""The demo's training runs: verl's own SFT trainer, model merger and PPO trainer, on the CPU backend.
+
+Each run is a child process started exactly as a user would start it (``torchrun -m
+verl.trainer.sft_trainer``, ``python -m verl.model_merger``, ``python -m verl.trainer.main_ppo``)
+on the NoRD CPU recipes (``recipes/navsim/nord_*_cpu.yaml``) with ``VERL_PLATFORM=cpu``. Its
+console output goes to a log file; its metrics to a JSONL file through verl's ``file`` logger,
+which is what the report reads.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Optional
+
+from nord_verl.cpu_backend.recipes import recipe_dir
+
+TAIL_LINES = 40  # lines of a failed run's log shown in the error
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """A finished child run: its log, its metrics file and its wall time."""
+
+    name: str
+    log: Path
+    metrics: Path
+    seconds: float
+
+    def records(self) -> list[dict]:
+        """verl's file-logger lines: ``{"step": k, "data": {metric: value}}``."""
+        return read_metrics(self.metrics)
+
+
+def read_metrics(path: Path) -> list[dict]:
+    if not path.is_file():
+        return []
+    records = []
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if line.strip():
+            try:
+                records.append(json.loads(line))
+            except json.JSONDecodeError as error:
+                raise ValueError(f"{path}:{number}: not a JSON line ({error.msg})") from None
+    return records
+
+
+def cpu_environment(threads: int, metrics: Path) -> dict[str, str]:
+    """The child environment: the CPU backend on, its thread count, verl's file logger target."""
+    env = dict(os.environ)
+    env.update(
+        VERL_PLATFORM="cpu",
+        NORD_VERL_CPU_THREADS=str(threads),
+        OMP_NUM_THREADS=str(threads),
+        VERL_FILE_LOGGER_PATH=str(metrics),
+        PYTHONUNBUFFERED="1",
+        TOKENIZERS_PARALLELISM="false",
+        RAY_DEDUP_LOGS="0",
+    )
+    env.pop("VERL_USE_EXTERNAL_PLUGINS", None)
+    return env
+
+
+def run_logged(name: str, command: list[str], log: Path, metrics: Path, threads: int,
+               progress: Optional[Callable[[int], None]] = None) -> RunResult:
+    """Run ``command``; its output goes to ``log``. Raises with the log's tail when it fails."""
+    log.parent.mkdir(parents=True, exist_ok=True)
+    metrics.parent.mkdir(parents=True, exist_ok=True)
+    metrics.unlink(missing_ok=True)
+    start = time.perf_counter()
+    with open(log, "w") as out:
+        out.write("$ " + " ".join(command) + "\n")
+        out.flush()
+        process = subprocess.Popen(command, stdout=out, stderr=subprocess.STDOUT, env=cpu_environment(threads, metrics))
+        seen = 0
+        while process.poll() is None:
+            time.sleep(1.0)
+            if progress is not None:
+                steps = _steps_logged(metrics)
+                if steps > seen:
+                    progress(steps - seen)
+                    seen = steps
+    seconds = time.perf_counter() - start
+    if process.returncode != 0:
+        tail = "\n".join(log.read_text(errors="replace").splitlines()[-TAIL_LINES:])
+        raise RuntimeError(f"{name} failed (exit {process.returncode}); last lines of {log}:\n{tail}")
+    if progress is not None:
+        steps = _steps_logged(metrics)
+        if steps > seen:
+            progress(steps - seen)
+    return RunResult(name, log, metrics, seconds)
+
+
+def _steps_logged(metrics: Path) -> int:
+    try:
+        return sum(1 for line in metrics.read_text().splitlines() if '"training/global_step"' in line or '"train/loss"' in line)
+    except OSError:
+        return 0
+
+
+def hydra_list(paths: list[str]) -> str:
+    return "[" + ",".join(f"'{p}'" for p in paths) + "]"
+
+
+def sft_command(train_files: list[str], val_files: list[str], model: Path, out: Path, steps: int, batch_size: int,
+                lr: float, seed: int) -> list[str]:
+    """``torchrun -m verl.trainer.sft_trainer`` on ``nord_sft_navsim_cpu`` (one process)."""
+    return [
+        sys.executable, "-m", "torch.distributed.run", "--standalone", "--nnodes=1", "--nproc-per-node=1",
+        "-m", "verl.trainer.sft_trainer",
+        "--config-path", str(recipe_dir("navsim")), "--config-name", "nord_sft_navsim_cpu",
+        f"data.train_files={hydra_list(train_files)}",
+        f"data.val_files={hydra_list(val_files)}",
+        f"model.path={model}",
+        f"data.train_batch_size={batch_size}",
+        f"data.micro_batch_size_per_gpu={batch_size}",
+        f"optim.lr={lr}",
+        f"trainer.total_training_steps={steps}",
+        # total_training_steps ends the run; enough epochs that the epoch count never does first.
+        f"trainer.total_epochs={steps}",
+        f"trainer.save_freq={steps}",
+        f"trainer.seed={seed}",
+        f"trainer.default_local_dir={out}",
+        "trainer.resume_mode=disable",
+        "trainer.logger=[console,file]",
+    ]
+
+
+def merge_command(step_dir: Path, target: Path) -> list[str]:
+    """``python -m verl.model_merger merge`` of one saved FSDP step into a Hugging Face checkpoint."""
+    return [sys.executable, "-m", "verl.model_merger", "merge", "--backend", "fsdp",
+            "--local_dir", str(step_dir), "--target_dir", str(target)]
+
+
+def rl_command(algorithm: str, train_files: list[str], val_files: list[str], model: Path, out: Path, *, steps: int,
+               prompts_per_step: int, ppo_epochs: int, group_size: int, lr: float, codebook: Path, vocab_size: int,
+               seed: int) -> list[str]:
+    """``python -m verl.trainer.main_ppo`` on ``nord_navsim_cpu``; the two algorithms differ in the estimator only.
+
+    One PPO mini-batch per step: verl cuts mini-batches in the order rollouts finish, which is not
+    the same run to run, so several mini-batches would make the update depend on timing.
+    ``ppo_epochs`` passes over it give the same number of optimizer steps, the later ones off-policy.
+    """
+    return [
+        sys.executable, "-m", "verl.trainer.main_ppo",
+        "--config-path", str(recipe_dir("navsim")), "--config-name", "nord_navsim_cpu",
+        f"algorithm.adv_estimator={algorithm}",
+        f"data.train_files={hydra_list(train_files)}",
+        f"data.val_files={hydra_list(val_files)}",
+        f"data.train_batch_size={prompts_per_step}",
+        f"data.seed={seed}",
+        f"actor_rollout_ref.model.path={model}",
+        f"actor_rollout_ref.actor.ppo_mini_batch_size={prompts_per_step}",
+        f"actor_rollout_ref.actor.ppo_epochs={ppo_epochs}",
+        f"actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu={prompts_per_step * group_size}",
+        f"actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu={prompts_per_step * group_size}",
+        f"actor_rollout_ref.actor.optim.lr={lr}",
+        f"actor_rollout_ref.rollout.n={group_size}",
+        f"actor_rollout_ref.rollout.seed={seed}",
+        f"reward.reward_kwargs.codebook_path={codebook}",
+        f"reward.reward_kwargs.codebook_vocab_size={vocab_size}",
+        f"trainer.total_training_steps={steps}",
+        f"trainer.test_freq={steps}",
+        "trainer.val_before_train=True",
+        f"trainer.default_local_dir={out}",
+        f"trainer.rollout_data_dir={out / 'rollouts'}",
+        f"trainer.validation_data_dir={out / 'validation'}",
+        "trainer.resume_mode=disable",
+        "trainer.logger=[console,file]",
+    ]
+
+
+def last_saved_step(checkpoint_dir: Path) -> Path:
+    """``global_step_N`` of the newest step verl's checkpoint manager recorded."""
+    tracker = checkpoint_dir / "latest_checkpointed_iteration.txt"
+    if not tracker.is_file():
+        raise FileNotFoundError(f"{tracker}: the SFT run saved no checkpoint")
+    return checkpoint_dir / f"global_step_{int(tracker.read_text().strip())}"
+
+
+def copy_codebook_record(prepared: Path, merged: Path) -> None:
+    """Keep prepare-checkpoint's ``nord_verl.json`` next to the merged weights (config.json has it too)."""
+    from nord_verl.model.checkpoint import INFO_FILENAME, read_checkpoint_info
+
+    shutil.copy2(prepared / INFO_FILENAME, merged / INFO_FILENAME)
+    read_checkpoint_info(merged)

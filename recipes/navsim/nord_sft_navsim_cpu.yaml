@@ -1,0 +1,46 @@
+# NoRD SFT on NAVSIM through verl's own SFT trainer on a CPU machine: checks, debugging, the demo; not speed.
+# nord_sft_navsim.yaml with the overrides a CPU needs; the method's keys are inherited unchanged.
+# Needs nord_verl's CPU backend, switched on by the environment (docs/cpu_training.md):
+#   VERL_PLATFORM=cpu torchrun --standalone --nproc-per-node=1 -m verl.trainer.sft_trainer \
+#     --config-path "$PWD/recipes/navsim" --config-name nord_sft_navsim_cpu \
+#     data.train_files=... data.val_files=... model.path=... trainer.default_local_dir=...
+
+hydra:
+  # verl's own configs (sft_trainer_engine and its component folders) inside the installed package.
+  searchpath:
+    - pkg://verl.trainer.config
+    # The CPU layer (nord_verl/cpu_backend/config/cpu_layer/sft_cpu.yaml).
+    - pkg://nord_verl.cpu_backend.config
+
+# Configs this one extends, in merge order.
+defaults:
+  # verl's engine-based SFT trainer config.
+  - sft_trainer_engine
+  # The NoRD NAVSIM SFT settings, as the GPU recipe nord_sft_navsim.yaml applies them.
+  - recipe@_global_: nord_sft_navsim
+  # The CPU layer (shared with the WOD-E2E recipe), applied after the recipe.
+  - cpu_layer@_global_: sft_cpu
+  # This file's keys are applied last and win.
+  - _self_
+
+# Small batches for a check.
+data:
+  # Samples per optimizer step.
+  train_batch_size: 8
+
+  # Samples per forward/backward pass.
+  micro_batch_size_per_gpu: 8
+
+# A few steps.
+trainer:
+  # Steps of the check (the recipe's 3 epochs are for GPUs).
+  total_training_steps: 2
+
+  # Validation loss at the end only.
+  test_freq: -1
+
+  # Save the last step only (merge.sh turns it into an HF checkpoint).
+  save_freq: ${trainer.total_training_steps}
+
+  # Run name on CPU.
+  experiment_name: nord_navsim_sft_cpu
