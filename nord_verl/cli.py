@@ -43,7 +43,7 @@ COMMANDS: tuple[Command, ...] = (
     Command("submit-waymo", "nord_verl.submit.waymo_cli", "WOD-E2E challenge submission (protobuf shards + tar.gz) from a generation dump; --check reads one back"),
     Command("submit-navsim", "nord_verl.submit.navsim_cli", "NAVSIM leaderboard submission.pkl from a generation dump; --check reads one back"),
     Command("analyze-difficulty", "nord_verl.analysis.cli", "difficulty-bias statistics and plots from verl rollout dumps"),
-    Command("demo", "nord_verl.demo.cli", "CPU miniature of the whole NoRD pipeline: SFT, then GRPO vs Dr. GRPO"),
+    Command("demo", "nord_verl.demo.cli", "CPU miniature of the whole NoRD pipeline trained by verl's own trainers: SFT, then GRPO vs Dr. GRPO"),
 )
 
 

@@ -1,7 +1,7 @@
 """Every subcommand follows one CLI convention (docs/cli.md), and its `--help` imports nothing heavy.
 
 The commands are taken from ``nord_verl.cli.COMMANDS``, so a new command is checked without
-editing this file. ``demo`` keeps its own flags (docs/demo.md) and is left out of the flag walk.
+editing this file.
 """
 
 from __future__ import annotations
@@ -16,8 +16,7 @@ import pytest
 
 from nord_verl.cli import COMMANDS, ArgumentParser, HelpFormatter, command_parser, main
 
-OWN_FLAGS = {"demo"}  # commands with their own flag set, documented on their page
-CONVENTION_COMMANDS = [c for c in COMMANDS if c.name not in OWN_FLAGS]
+CONVENTION_COMMANDS = list(COMMANDS)
 HEAVY_MODULES = ("torch", "verl", "transformers", "ray", "vllm", "tensordict")
 
 # other spellings of the shared flags: each of these things has exactly one name
@@ -134,14 +133,12 @@ def test_shared_flags_mean_the_same_everywhere():
 
 def test_help_imports_no_heavy_module():
     """`nord-verl <cmd> --help` for every command, in one fresh interpreter: which heavy modules
-    each one pulled in (demo is known to import the training stack, tested below)."""
+    each one pulled in."""
     code = f"""
 import contextlib, io, json, sys
 from nord_verl.cli import COMMANDS, main
 heavy, found = {HEAVY_MODULES!r}, {{}}
 for command in COMMANDS:
-    if command.name == "demo":
-        continue
     with contextlib.redirect_stdout(io.StringIO()):
         try:
             main([command.name, "--help"])
@@ -152,16 +149,8 @@ print(json.dumps(found))
 """
     result = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
     found = json.loads(result.stdout)
-    assert set(found) == {c.name for c in COMMANDS} - {"demo"}
+    assert set(found) == {c.name for c in COMMANDS}
     assert found == {name: [] for name in found}
-
-
-@pytest.mark.xfail(strict=True, reason="nord_verl.demo.cli imports the demo pipeline (torch) at module level")
-def test_demo_help_imports_no_heavy_module():
-    code = "import sys\nfrom nord_verl.cli import main\ntry:\n    main(['demo', '--help'])\nexcept SystemExit:\n    pass\n" \
-           f"print([m for m in {HEAVY_MODULES!r} if m in sys.modules])"
-    result = subprocess.run([sys.executable, "-c", code], check=True, capture_output=True, text=True)
-    assert result.stdout.strip().splitlines()[-1] == "[]"
 
 
 def test_mistyped_command_and_flag_suggest_the_right_one(capsys):

@@ -9,26 +9,27 @@ ALGORITHM_CHOICES = ("grpo", "dr_grpo")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    # Defaults are spelled out here (not read from DemoConfig) so that --help imports no torch.
-    parser.add_argument("--out", default="demo_out", help="output folder: data, codebook, checkpoints, verl logs and dumps, report.md, plots, summary.json (default: %(default)s)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the world, the model init, SFT and both RL runs (default: %(default)s)")
+    # Defaults are spelled out here (not read from DemoConfig) so that --help imports no torch;
+    # nord_verl.cli's formatter appends them, and a None default says its value in words.
+    parser.add_argument("--out", default="demo_out", metavar="DIR", help="output folder: data, codebook, checkpoints, verl logs and dumps, report.md, plots, summary.json")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the world, the model init, SFT and both RL runs")
     parser.add_argument("--quick", action="store_true", help=f"a smoke run of every stage ({', '.join(f'{k}={v}' for k, v in QUICK.items())}); explicit options still win")
     parser.add_argument("--sft-scenes", type=int, default=None, help="scenes in the (deliberately small) SFT split (default: 48)")
     parser.add_argument("--rl-scenes", type=int, default=None, help="scenes in the RL prompt split (default: 96)")
     parser.add_argument("--eval-scenes", type=int, default=None, help="held-out scenes, verl's validation set before and after RL (default: 64)")
     parser.add_argument("--sft-steps", type=int, default=None, help="SFT optimizer steps of verl.trainer.sft_trainer (default: 100)")
-    parser.add_argument("--sft-batch-size", type=int, default=16, help="SFT batch size (default: %(default)s)")
-    parser.add_argument("--sft-lr", type=float, default=5e-3, help="SFT peak learning rate, cosine schedule (default: %(default)s)")
+    parser.add_argument("--sft-batch-size", type=int, default=16, help="SFT batch size")
+    parser.add_argument("--sft-lr", type=float, default=5e-3, help="SFT peak learning rate, cosine schedule")
     parser.add_argument("--rl-steps", type=int, default=None, help="RL steps of verl.trainer.main_ppo per algorithm (default: 20)")
     parser.add_argument("--prompts-per-step", type=int, default=None, help="prompts per RL step (default: 8)")
-    parser.add_argument("--group-size", type=int, default=8, help="responses per prompt, the GRPO group (NoRD: 8) (default: %(default)s)")
-    parser.add_argument("--rl-lr", type=float, default=1e-3, help="RL learning rate, constant (default: %(default)s)")
-    parser.add_argument("--ppo-epochs", type=int, default=2, help="passes (optimizer steps) over each RL step's batch, one mini-batch each (default: %(default)s)")
+    parser.add_argument("--group-size", type=int, default=8, help="responses per prompt, the GRPO group (NoRD: 8)")
+    parser.add_argument("--rl-lr", type=float, default=1e-3, help="RL learning rate, constant")
+    parser.add_argument("--ppo-epochs", type=int, default=2, help="passes (optimizer steps) over each RL step's batch, one mini-batch each")
     parser.add_argument("--algorithms", nargs="+", default=list(ALGORITHM_CHOICES), choices=ALGORITHM_CHOICES, help="algorithm.adv_estimator of each RL run from the same SFT model (default: grpo dr_grpo)")
-    parser.add_argument("--vocab-size", type=int, default=128, help="TRAJ tokens of the codebook built from the training experts (default: %(default)s)")
-    parser.add_argument("--hidden-size", type=int, default=64, help="hidden size of the tiny Qwen2.5-VL language model (default: %(default)s)")
-    parser.add_argument("--layers", type=int, default=2, help="decoder layers of the tiny model (default: %(default)s)")
-    parser.add_argument("--threads", type=int, default=1, help="torch threads of each verl process; they take turns on the cores (default: %(default)s)")
+    parser.add_argument("--vocab-size", type=int, default=128, help="TRAJ tokens of the codebook built from the training experts")
+    parser.add_argument("--hidden-size", type=int, default=64, help="hidden size of the tiny Qwen2.5-VL language model")
+    parser.add_argument("--layers", type=int, default=2, help="decoder layers of the tiny model")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads of each verl process; they take turns on the cores")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
