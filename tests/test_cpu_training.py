@@ -119,16 +119,22 @@ def test_the_actor_weights_moved(world, sft, ppo) -> None:
 def test_validation_answers_equal_greedy_generate_on_the_trained_checkpoint(world, sft, ppo) -> None:
     from nord_verl.demo.evaluate import validation_answers
     from nord_verl.demo.pipeline import MAX_RESPONSE_TOKENS
-    from nord_verl.demo.policy import greedy_answers
+    from nord_verl.demo.policy import divergence_gaps, greedy_answers
     from nord_verl.demo.world import split_items
     from nord_verl.rewards.output_format import length_reward
 
     answers = validation_answers(world["root"] / "ppo" / "validation" / "0.jsonl")
     samples = [item.sample for item in split_items(world["items"], "eval")]
     direct = greedy_answers(sft["model"], samples, world["prompt_config"], world["codebook"], MAX_RESPONSE_TOKENS)
-    assert {token: answers[token]["output"] for token in direct} == direct
+    sampled = {token: answers[token]["output"] for token in direct}
     # the checkpoint answers in format, so the comparison is a real one (positions matter)
     assert np.mean([length_reward(text, 8, VOCAB) > 0 for text in direct.values()]) >= 0.5
+    # Validation samples at T = 0.01: it may leave the greedy path only where two logits nearly tie
+    # (a 0.1 gap is taken with probability ~exp(-10)); wrong rope positions would differ everywhere.
+    same = [token for token in direct if sampled[token] == direct[token]]
+    assert len(same) >= 0.75 * len(direct)
+    gaps = divergence_gaps(sft["model"], samples, world["prompt_config"], world["codebook"], sampled, direct)
+    assert all(0.0 <= gap < 0.1 for gap in gaps.values()), gaps
 
 
 def test_contract_command_runs_on_the_gpu_smoke_inputs(tmp_path) -> None:

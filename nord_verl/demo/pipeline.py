@@ -186,7 +186,7 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     """Run every stage, write the report under ``config.out``; returns the summary."""
     from nord_verl.data.prompt import PromptConfig
     from nord_verl.demo import verl_runs
-    from nord_verl.demo.policy import greedy_answers
+    from nord_verl.demo.policy import divergence_gaps, greedy_answers
     from nord_verl.demo.report import write_report
 
     root = Path(config.out).resolve()
@@ -266,6 +266,9 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
                                 max_new_tokens=MAX_RESPONSE_TOKENS)
         checks["sft_answers_compared"] = len(direct)
         checks["sft_answers_differing_from_generate"] = sum(answers[token]["output"] != text for token, text in direct.items())
+        gaps = divergence_gaps(sft_model, [item.sample for item in eval_items], prompt_config, codebook,
+                               {token: record["output"] for token, record in answers.items()}, direct)
+        checks["sft_largest_logit_gap_where_they_differ"] = max(gaps.values(), default=0.0)
         for algorithm in rl_results:
             other = eval_from_validation(runs / algorithm / "validation" / "0.jsonl")
             checks[f"sft_validation_pdms_{algorithm}"] = other.pdms

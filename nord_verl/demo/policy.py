@@ -46,3 +46,36 @@ def greedy_answers(model_dir: str | Path, samples: list[DrivingSample], prompt_c
         out = model.generate(**inputs, generation_config=config)
         answers[sample.sample_id] = tokenizer.decode(out[0, inputs["input_ids"].shape[1]:], skip_special_tokens=True)
     return answers
+
+
+@torch.no_grad()
+def divergence_gaps(model_dir: str | Path, samples: list[DrivingSample], prompt_config: PromptConfig, codebook,
+                    sampled: dict[str, str], greedy: dict[str, str]) -> dict[str, float]:
+    """Sample id -> logit gap between the greedy and the sampled token where two answers first differ.
+
+    Validation samples at temperature 0.01, so it can leave the greedy path where two logits are
+    within a few hundredths of each other (a gap of g is taken with probability ~exp(-g / 0.01));
+    a gap well above that would mean the two paths compute different logits.
+    """
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    processor = AutoProcessor.from_pretrained(model_dir)
+    tokenizer = processor.tokenizer
+    model = AutoModelForImageTextToText.from_pretrained(model_dir, dtype=torch.float32, attn_implementation="sdpa").eval()
+    gaps = {}
+    for sample in samples:
+        a, b = sampled.get(sample.sample_id), greedy.get(sample.sample_id)
+        if a is None or b is None or a == b:
+            continue
+        # The dumps drop EOS; where one answer is a prefix of the other, EOS is where they part.
+        ids_a = tokenizer(a, add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
+        ids_b = tokenizer(b, add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
+        first = next(i for i, (x, y) in enumerate(zip(ids_a, ids_b)) if x != y)
+        inputs = processor_inputs(processor, sample, prompt_config, codebook)
+        prefix = torch.tensor([ids_b[:first]], dtype=torch.long)
+        inputs["input_ids"] = torch.cat([inputs["input_ids"], prefix], dim=1)
+        inputs["attention_mask"] = torch.ones_like(inputs["input_ids"])
+        inputs["mm_token_type_ids"] = torch.cat([inputs["mm_token_type_ids"], torch.zeros_like(prefix)], dim=1)
+        logits = model(**inputs).logits[0, -1].float()
+        gaps[sample.sample_id] = float(logits[ids_b[first]] - logits[ids_a[first]])
+    return gaps

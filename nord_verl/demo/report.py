@@ -42,15 +42,22 @@ def pdms_table(evals: dict) -> str:
 
 
 def training_table(training: dict, names: dict[str, str]) -> str:
-    """Markdown table: first and last step of each RL run (rollout means x 100, seconds per step)."""
-    rows = ["| algorithm | step | reward r | format | 8 tokens | PDMS (rollouts) | s / step | gen | old log-prob | update | weight sync |",
-            "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+    """Markdown table: first and last step of each RL run (means over the step's rollouts, x 100)."""
+    rows = ["| algorithm | step | reward r | format | 8 tokens | PDMS (rollouts) |", "|---|---:|---:|---:|---:|---:|"]
     for key, steps in training.items():
         for row in (steps[0], steps[-1]) if len(steps) > 1 else steps:
-            seconds = [row.get(f"seconds_{k}", float("nan")) for k in ("step", "gen", "old_log_prob", "update_actor", "update_weights")]
-            rows.append(f"| {names[key]} | {row['step']} | {100 * row['reward']:.2f} | {100 * row.get('format_rate', float('nan')):.1f} | "
-                        f"{100 * row.get('length_rate', float('nan')):.1f} | {100 * row.get('driving', float('nan')):.2f} | "
-                        + " | ".join(f"{s:.2f}" for s in seconds) + " |")
+            rows.append(f"| {names[key]} | {row['step']} | {100 * row['reward']:.2f} | {100 * row['format_rate']:.1f} | "
+                        f"{100 * row['length_rate']:.1f} | {100 * row['driving']:.2f} |")
+    return "\n".join(rows)
+
+
+def step_seconds_table(training: dict, names: dict[str, str]) -> str:
+    """Markdown table: mean seconds per RL step and its split, from verl's ``timing_s/*``."""
+    keys = ("step", "gen", "old_log_prob", "update_actor", "update_weights")
+    rows = ["| algorithm | s / step | gen | old log-prob | update | weight sync |", "|---|---:|---:|---:|---:|---:|"]
+    for key, steps in training.items():
+        means = [np.mean([row[f"seconds_{k}"] for row in steps if f"seconds_{k}" in row] or [np.nan]) for k in keys]
+        rows.append(f"| {names[key]} | " + " | ".join(f"{m:.2f}" for m in means) + " |")
     return "\n".join(rows)
 
 
@@ -239,7 +246,11 @@ with the spread of the group (NoRD section 3, difficulty bias):
 {check_rows}
 
 `sft_answers_differing_from_generate`: eval scenes where verl's validation answer of the SFT
-model differs from transformers' greedy `generate` with the processor's full inputs.
+model differs from transformers' greedy `generate` with the processor's full inputs;
+`sft_largest_logit_gap_where_they_differ`: at the first token where such a pair parts, how far
+the sampled token's logit lies below the greedy one. Validation samples at temperature 0.01, so
+it leaves the greedy path only where two logits nearly tie (a gap g is taken with probability
+about exp(-g / 0.01)); `sft_validation_pdms_*`: the SFT model's validation PDMS in each run.
 
 ## What the model sees
 
@@ -250,6 +261,10 @@ model differs from transformers' greedy `generate` with the processor's full inp
 | stage | s |
 |---|---:|
 {timing_rows}
+
+Per RL step (verl's `timing_s/*`; `gen` waits on verl's 2 s replay-buffer poll, docs/cpu_training.md):
+
+{step_seconds_table(summary.training, names)}
 """
     artifacts["report"].write_text(text)
     return {k: str(v) for k, v in artifacts.items()}
