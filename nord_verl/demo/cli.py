@@ -20,7 +20,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sft-steps", type=int, default=None, help="SFT optimizer steps of verl.trainer.sft_trainer (default: 100)")
     parser.add_argument("--sft-batch-size", type=int, default=16, help="SFT batch size")
     parser.add_argument("--sft-lr", type=float, default=5e-3, help="SFT peak learning rate, cosine schedule")
-    parser.add_argument("--rl-steps", type=int, default=None, help="RL steps of verl.trainer.main_ppo per algorithm (default: 20)")
+    parser.add_argument("--rl-steps", type=int, default=None, help="RL steps of verl.trainer.main_ppo per algorithm (default: 16)")
     parser.add_argument("--prompts-per-step", type=int, default=None, help="prompts per RL step (default: 8)")
     parser.add_argument("--group-size", type=int, default=8, help="responses per prompt, the GRPO group (NoRD: 8)")
     parser.add_argument("--rl-lr", type=float, default=1e-3, help="RL learning rate, constant")

@@ -57,7 +57,7 @@ class SFTConfig:
 class RLConfig:
     """verl PPO runs from the SFT model (recipe nord_navsim_cpu); only the estimator differs between them."""
 
-    steps: int = 20
+    steps: int = 16
     prompts_per_step: int = 8
     group_size: int = 8  # NoRD: 8
     lr: float = 1e-3  # [1] constant; the paper's 5e-6 is for a 3B model

@@ -22,6 +22,9 @@ from typing import Callable, Optional
 from nord_verl.cpu_backend.recipes import recipe_dir
 
 TAIL_LINES = 40  # lines of a failed run's log shown in the error
+SFT_MICRO_BATCH = 4  # samples per SFT forward/backward pass
+ACTOR_MICRO_BATCH = 8  # responses per PPO forward/backward pass
+LOG_PROB_MICRO_BATCH = 16  # responses per old-log-prob forward pass
 
 
 @dataclass(frozen=True)
@@ -119,7 +122,7 @@ def sft_command(train_files: list[str], val_files: list[str], model: Path, out: 
         f"data.val_files={hydra_list(val_files)}",
         f"model.path={model}",
         f"data.train_batch_size={batch_size}",
-        f"data.micro_batch_size_per_gpu={batch_size}",
+        f"data.micro_batch_size_per_gpu={min(batch_size, SFT_MICRO_BATCH)}",
         f"optim.lr={lr}",
         f"trainer.total_training_steps={steps}",
         # total_training_steps ends the run; enough epochs that the epoch count never does first.
@@ -158,8 +161,10 @@ def rl_command(algorithm: str, train_files: list[str], val_files: list[str], mod
         f"actor_rollout_ref.model.path={model}",
         f"actor_rollout_ref.actor.ppo_mini_batch_size={prompts_per_step}",
         f"actor_rollout_ref.actor.ppo_epochs={ppo_epochs}",
-        f"actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu={prompts_per_step * group_size}",
-        f"actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu={prompts_per_step * group_size}",
+        # Small micro-batches run faster on a CPU (cache-sized tensors): 8 responses per backward pass,
+        # 16 per log-prob pass (measured 4.5 s vs 7.7 s per update of 64 responses with one pass of 64).
+        f"actor_rollout_ref.actor.ppo_micro_batch_size_per_gpu={ACTOR_MICRO_BATCH}",
+        f"actor_rollout_ref.rollout.log_prob_micro_batch_size_per_gpu={LOG_PROB_MICRO_BATCH}",
         f"actor_rollout_ref.actor.optim.lr={lr}",
         f"actor_rollout_ref.rollout.n={group_size}",
         f"actor_rollout_ref.rollout.seed={seed}",
