@@ -183,3 +183,31 @@ def test_bad_input_is_named(tmp_path: Path) -> None:
     (tmp_path / "4.jsonl").write_text('["input", "output"]\n')
     with pytest.raises(ValueError, match=r"4\.jsonl:1: expected a JSON object, got list"):
         read_rollouts(tmp_path, progress=False)
+
+
+def test_reward_components_are_recovered_from_a_rollout_dump(tmp_path):
+    """verl's training dumps hold the answer and r; r_f, r_l follow from the text, r_d = 1.5 r - r_f - r_l."""
+    from nord_verl.analysis.reward_curves import reward_curves
+    from nord_verl.trajectory.tokens import format_tokens
+
+    dumps = tmp_path / "rollouts"
+    dumps.mkdir()
+    answers = [
+        format_tokens(list(range(8))),  # well formed, 8 tokens
+        format_tokens(list(range(3))),  # well formed, wrong length
+        "TRAJ_0001 go",  # malformed
+        format_tokens([1, 2, 3, 4, 5, 6, 7, 9999]),  # id beyond a 128-token vocabulary: malformed, 7 valid tokens
+    ]
+    driving = [0.8, 0.0, 0.0, 0.0]  # r_d of each answer (0 unless the length is right)
+    scores = []
+    for text, r_d in zip(answers, driving):
+        r_f = 0.25 if text != "TRAJ_0001 go" and "9999" not in text else 0.0
+        r_l = 0.25 if text == answers[0] else 0.0
+        scores.append((r_f + r_l + r_d) / 1.5)
+    (dumps / "3.jsonl").write_text("".join(json.dumps({"input": "p", "output": t, "gts": "g", "score": s, "step": 3, "uid": f"u_0_{i}"}) + "\n"
+                                           for i, (t, s) in enumerate(zip(answers, scores))))
+    [row] = reward_curves(dumps, "navsim", vocab_size=128, progress=False)
+    assert row.step == 3 and row.responses == 4
+    assert row.format_rate == 0.5 and row.length_rate == 0.25
+    assert row.driving == pytest.approx(0.8 / 4, abs=1e-12)
+    assert row.reward == pytest.approx(sum(scores) / 4, abs=1e-15)

@@ -47,6 +47,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="value range of --field for histograms and plots (default: 0 1)")
     parser.add_argument("--label", nargs="+", default=None,
                         help="run names for titles and sub-folders, one per ROLLOUT_DIR (default: the directory names)")
+    parser.add_argument("--benchmark", choices=("navsim", "waymo_e2e"), default="navsim",
+                        help="the answers' benchmark (8 or 10 TRAJ tokens), for the per-step format / length / "
+                             "driving-score rates recovered from the dumps")
+    parser.add_argument("--vocab-size", type=int, default=2048,
+                        help="TRAJ tokens of the checkpoint, for the same rates (a token id at or beyond it is invalid)")
     parser.add_argument("--no-plots", action="store_true", help="write difficulty.json only")
     parser.add_argument("--no-progress", action="store_true", help="hide the progress bar")
 
@@ -117,6 +122,9 @@ def _report(summary: dict, field: str, label: str) -> None:
         print(f"  step {step}: mean {field} {mean:.4f}, mean group std {std:.4f}")
     for name, region in pol["regions"].items():
         print(f"  steps {pol['steps']}: {name:>16}: {region['fraction']:6.1%} of groups, mean std {region['mean_std']:.3f}")
+    for row in summary.get("reward_components", []):
+        print(f"  step {row['step']}: format {row['format_rate']:.1%}, length {row['length_rate']:.1%}, "
+              f"driving score {row['driving']:.4f}")
     tertiles = summary["tertile_improvement"]
     print(f"  tertiles ({tertiles['scenes']} scenes in both {tertiles['before_steps']} and {tertiles['after_steps']}):")
     for name, t in tertiles.get("tertiles", {}).items():
@@ -144,6 +152,11 @@ def main(args: argparse.Namespace) -> int:
             run, args.field, args.scene_key, args.before, args.after, args.bins, value_range,
             progress=not args.no_progress,
         )
+        if args.field == "score":
+            from nord_verl.analysis.reward_curves import reward_curves
+
+            # verl logs only the summed reward at training steps; the components come from the dumps.
+            summary["reward_components"] = [row.to_dict() for row in reward_curves(run, args.benchmark, args.vocab_size, progress=False)]
         summaries[label] = summary
         run_out = out / label if several else out
         run_out.mkdir(parents=True, exist_ok=True)
