@@ -77,7 +77,7 @@ def test_cameras_show_road_and_lead_vehicle():
     assert not np.array_equal(side, front)
 
 
-QUICK = dict(sft_scenes=16, rl_scenes=8, eval_scenes=8, sft_steps=40, rl_steps=2, prompts_per_step=2)
+QUICK = dict(sft_scenes=16, rl_scenes=8, eval_scenes=8, sft_steps=24, rl_steps=2, prompts_per_step=2)
 
 
 def quick_config(out):
