@@ -165,6 +165,7 @@ def test_platform_answers_like_a_cpu() -> None:
     free, total = DEVICE_MODULE.mem_get_info()
     assert 0 < free <= total
     assert DEVICE_MODULE.memory_allocated() == 0 and DEVICE_MODULE.empty_cache() is None
+    assert DEVICE_MODULE.is_available() is False  # verl's accelerator-memory helpers take their CPU branch
     state = DEVICE_MODULE.get_rng_state()
     first = torch.rand(3)
     DEVICE_MODULE.set_rng_state(state)
