@@ -10,7 +10,8 @@ Inert unless ``VERL_PLATFORM=cpu`` is set: then, on every ``import verl`` (throu
   (``verl/workers/engine/fsdp/transformer_impl.py``) and honours this variable when it picks one
   (``verl/workers/engine/base.py:EngineRegistry.get_engine_cls``); the engine then runs on the
   platform's device, the CPU;
-* the two workarounds of verl 0.9.1 internals in :mod:`nord_verl.cpu_backend.workarounds`.
+* the two workarounds of verl 0.9.1 internals in :mod:`nord_verl.cpu_backend.workarounds`;
+* ``torch.set_num_threads($NORD_VERL_CPU_THREADS)`` where that variable is set.
 
 On a GPU machine (no ``VERL_PLATFORM=cpu``) none of this is imported. ``nord-verl check`` says
 whether the backend is active. The recipe layer is ``recipes/*/nord_*_cpu.yaml``.
@@ -23,6 +24,9 @@ import os
 PLATFORM_NAME = "cpu"
 ROLLOUT_NAME = "hf"
 ADAPTER_PATH = "nord_verl.cpu_backend.hf_replica.HFServerAdapter"
+# torch threads of every process of a CPU run (trainer, workers, rollout server); unset: torch's default.
+# On two cores one thread each was fastest (docs/cpu_training.md): the processes take turns.
+THREADS_ENV = "NORD_VERL_CPU_THREADS"
 
 _active = False
 
@@ -82,4 +86,9 @@ def activate() -> None:
     rollout_base._ROLLOUT_REGISTRY[(ROLLOUT_NAME, "async")] = ADAPTER_PATH
     os.environ.setdefault("VERL_ENGINE_DEVICE", "cuda")
     workarounds.install()
+    threads = os.environ.get(THREADS_ENV)
+    if threads:
+        import torch
+
+        torch.set_num_threads(int(threads))
     _active = True

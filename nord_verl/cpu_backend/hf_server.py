@@ -15,8 +15,6 @@ group) are decoded as one batch; each keeps its own seed, so batching never chan
 from __future__ import annotations
 
 import asyncio
-import logging
-import os
 import threading
 import time
 from collections import defaultdict
@@ -27,7 +25,6 @@ import torch
 
 from nord_verl.cpu_backend.sampling import GumbelSampler, SamplingSpec, prompt_digest, request_seed
 
-logger = logging.getLogger(__name__)
 
 BATCH_WINDOW_S = 0.02  # [s] how long a new request waits for the rest of its group before decoding starts
 TORCH_DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
@@ -80,7 +77,6 @@ class HFRolloutServer:
         self.config = config
         self.replica_rank = replica_rank
         path = model_config.local_path or model_config.path
-        torch.set_num_threads(int(os.environ.get("NORD_VERL_CPU_THREADS", os.cpu_count() or 1)))
         self.processor = AutoProcessor.from_pretrained(path, trust_remote_code=model_config.trust_remote_code)
         self.tokenizer = self.processor.tokenizer
         attn = (model_config.override_config or {}).get("attn_implementation", "sdpa")
