@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import sys
 
 QUICK = dict(sft_scenes=16, rl_scenes=8, eval_scenes=8, sft_steps=4, rl_steps=2, prompts_per_step=2)
 ALGORITHM_CHOICES = ("grpo", "dr_grpo")
@@ -73,8 +74,13 @@ def main(args: argparse.Namespace) -> int:
         hf_logging.disable_progress_bar()  # also transformers' own "Loading weights" / "Writing model shards" bars
     from nord_verl.demo.pipeline import run_demo
     from nord_verl.demo.report import pdms_table
+    from nord_verl.demo.verl_runs import TrainerRunError
 
-    summary = run_demo(config)
+    try:
+        summary = run_demo(config)
+    except TrainerRunError as error:
+        print(f"nord-verl demo: error: {error}", file=sys.stderr)
+        return 1
     print()
     print(pdms_table(summary.evals))
     print()

@@ -20,11 +20,16 @@ from pathlib import Path
 from typing import Callable, Optional
 
 from nord_verl.cpu_backend.recipes import recipe_dir
+from nord_verl.data.parquet import hydra_list
 
 TAIL_LINES = 40  # lines of a failed run's log shown in the error
 SFT_MICRO_BATCH = 4  # samples per SFT forward/backward pass
 ACTOR_MICRO_BATCH = 8  # responses per PPO forward/backward pass
 LOG_PROB_MICRO_BATCH = 16  # responses per old-log-prob forward pass
+
+
+class TrainerRunError(RuntimeError):
+    """A child trainer run exited non-zero; the message ends with the tail of its log."""
 
 
 @dataclass(frozen=True)
@@ -92,7 +97,7 @@ def run_logged(name: str, command: list[str], log: Path, metrics: Path, threads:
     seconds = time.perf_counter() - start
     if process.returncode != 0:
         tail = "\n".join(log.read_text(errors="replace").splitlines()[-TAIL_LINES:])
-        raise RuntimeError(f"{name} failed (exit {process.returncode}); last lines of {log}:\n{tail}")
+        raise TrainerRunError(f"{name} failed (exit {process.returncode}); last lines of {log}:\n{tail}")
     if progress is not None:
         steps = _steps_logged(metrics)
         if steps > seen:
@@ -105,10 +110,6 @@ def _steps_logged(metrics: Path) -> int:
         return sum(1 for line in metrics.read_text().splitlines() if '"training/global_step"' in line or '"train/loss"' in line)
     except OSError:
         return 0
-
-
-def hydra_list(paths: list[str]) -> str:
-    return "[" + ",".join(f"'{p}'" for p in paths) + "]"
 
 
 def sft_command(train_files: list[str], val_files: list[str], model: Path, out: Path, steps: int, batch_size: int,
