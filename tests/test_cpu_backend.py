@@ -299,17 +299,21 @@ def test_server_log_probs_equal_a_plain_forward(server) -> None:
     assert np.abs(np.asarray(output.log_probs) - expected.numpy()).max() < 1e-5
 
 
-def test_a_batched_group_gives_the_answers_of_single_requests(server) -> None:
-    ids, images = _prompt(server, 3)
+def test_a_batch_of_groups_gives_the_answers_of_single_requests(server) -> None:
+    """Two groups of 4 decoded as one left-padded batch of 8 draw what each request draws alone."""
+    (ids_a, images_a), (ids_b, images_b) = _prompt(server, 3), _prompt(server, 30)
+    assert len(ids_a) != len(ids_b) or ids_a != ids_b
     params = {"temperature": 1.0}
+    requests = [(ids_a, images_a, params)] * 4 + [(ids_b, images_b, params)] * 4
     server.set_global_steps(5)
-    batched = _generate_all(server, [(ids, images, params)] * 8)
+    batched = _generate_all(server, requests)
     assert server.stats.batch_sizes[-1] == 8
     server.set_global_steps(6)
-    server.set_global_steps(5)  # a new step resets the occurrence counters: the same 8 seeds again
-    singles = [_generate_all(server, [(ids, images, params)])[0] for _ in range(8)]
-    assert sorted(o.token_ids for o in batched) == sorted(o.token_ids for o in singles)
-    assert len({tuple(o.token_ids) for o in batched}) > 1
+    server.set_global_steps(5)  # a new step resets the occurrence counters: the same seeds again
+    singles = [_generate_all(server, [request])[0] for request in requests]
+    assert [o.token_ids for o in batched] == [o.token_ids for o in singles]
+    assert np.abs(np.concatenate([o.log_probs for o in batched]) - np.concatenate([o.log_probs for o in singles])).max() < 1e-5
+    assert len({tuple(o.token_ids) for o in batched}) > 2
 
 
 def test_weight_updates_move_the_rollout_model(server) -> None:

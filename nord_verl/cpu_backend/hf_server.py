@@ -8,8 +8,9 @@ input is what the processor gives for that prompt — ``pixel_values``, ``image_
 it the positions, and so the answers, are wrong) — exactly as verl's actor sees it
 (``verl/experimental/agent_loop/agent_loop.py:_compute_position_ids``).
 
-Concurrent requests for the same prompt and sampling parameters (the n answers of one GRPO
-group) are decoded as one batch; each keeps its own seed, so batching never changes an answer.
+Concurrent requests with the same sampling parameters (a step's groups, or a validation set) are
+decoded as one left-padded batch of up to ``rollout.max_num_seqs`` rows; each keeps its own seed,
+so batching never changes which token is drawn (the logits agree to float rounding).
 """
 
 from __future__ import annotations
@@ -26,7 +27,7 @@ import torch
 from nord_verl.cpu_backend.sampling import GumbelSampler, SamplingSpec, prompt_digest, request_seed
 
 
-BATCH_WINDOW_S = 0.02  # [s] how long a new request waits for the rest of its group before decoding starts
+BATCH_WINDOW_S = 0.02  # [s] how long a new request waits for the rest of its batch before decoding starts
 TORCH_DTYPES = {"float32": torch.float32, "fp32": torch.float32, "bfloat16": torch.bfloat16, "bf16": torch.bfloat16,
                 "float16": torch.float16, "fp16": torch.float16}
 
@@ -36,9 +37,8 @@ class _Request:
     prompt_ids: list[int]
     images: list[Any]
     spec: SamplingSpec
-    digest: bytes
     future: asyncio.Future
-    seed: int = 0
+    seed: int
 
 
 @dataclass
@@ -94,6 +94,8 @@ class HFRolloutServer:
             do_sample=False, max_new_tokens=int(config.response_length), eos_token_id=self.eos_ids,
             pad_token_id=self.tokenizer.pad_token_id if self.tokenizer.pad_token_id is not None else self.eos_ids[0],
         )
+        # Requests decoded in one generate call: verl's max_num_seqs, as vLLM batches up to it.
+        self.max_batch = max(1, int(config.max_num_seqs))
         self.base_seed = int(config.seed)
         self.global_steps = 0
         self.occurrences: dict[tuple, int] = defaultdict(int)
@@ -130,7 +132,7 @@ class HFRolloutServer:
         occurrence = self.occurrences[key]
         self.occurrences[key] += 1
         loop = asyncio.get_running_loop()
-        request = _Request(prompt_ids, images, spec, digest, loop.create_future(),
+        request = _Request(prompt_ids, images, spec, loop.create_future(),
                            seed=request_seed(self.base_seed, self.global_steps, digest, spec, occurrence))
         self._queue.append(request)
         self._ensure_worker()
@@ -151,17 +153,18 @@ class HFRolloutServer:
             self._wake.clear()
             await asyncio.sleep(BATCH_WINDOW_S)
             while self._queue:
-                first = self._queue[0]
-                group = [r for r in self._queue if r.digest == first.digest and r.spec == first.spec]
-                self._queue = [r for r in self._queue if not (r.digest == first.digest and r.spec == first.spec)]
+                spec = self._queue[0].spec
+                batch = [r for r in self._queue if r.spec == spec][: self.max_batch]
+                chosen = set(map(id, batch))
+                self._queue = [r for r in self._queue if id(r) not in chosen]
                 try:
-                    results = await asyncio.to_thread(self._decode, group)
+                    results = await asyncio.to_thread(self._decode, batch)
                 except Exception as error:  # every caller of the batch sees the error
-                    for request in group:
+                    for request in batch:
                         if not request.future.done():
                             request.future.set_exception(error)
                     continue
-                for request, result in zip(group, results):
+                for request, result in zip(batch, results):
                     if not request.future.done():
                         request.future.set_result(result)
 
@@ -188,27 +191,42 @@ class HFRolloutServer:
         inputs["mm_token_type_ids"] = mm_token_type_ids
         return inputs
 
-    def _decode(self, group: list[_Request]) -> list[tuple[list[int], list[float]]]:
-        first = group[0]
-        inputs = self.model_inputs(first.prompt_ids, first.images)
-        size = len(group)
-        # Qwen2.5-VL stacks the vision patches of every image of the batch along dim 0, so repeating
-        # dim 0 of each input gives `size` copies of the prompt with its images.
-        batch = {name: value.repeat(size, *([1] * (value.dim() - 1))) for name, value in inputs.items()}
-        sampler = GumbelSampler(first.spec, [r.seed for r in group], self.banned_ids)
+    def batch_inputs(self, requests: list[_Request]) -> tuple[dict[str, torch.Tensor], int]:
+        """One ``generate`` batch of the requests' prompts, left-padded to a common width.
+
+        Qwen2.5-VL stacks the vision patches of every image of the batch along dim 0 in row order;
+        the padding is masked out and gets ``mm_token_type_ids`` 0. Returns the inputs and the width.
+        """
+        rows = [self.model_inputs(r.prompt_ids, r.images) for r in requests]
+        width = max(row["input_ids"].shape[1] for row in rows)
+        pad = self.generation_config.pad_token_id
+        padded: dict[str, list[torch.Tensor]] = {"input_ids": [], "attention_mask": [], "mm_token_type_ids": []}
+        for row in rows:
+            missing = width - row["input_ids"].shape[1]
+            padded["input_ids"].append(torch.nn.functional.pad(row["input_ids"], (missing, 0), value=pad))
+            padded["attention_mask"].append(torch.nn.functional.pad(row["attention_mask"], (missing, 0), value=0))
+            padded["mm_token_type_ids"].append(torch.nn.functional.pad(row["mm_token_type_ids"], (missing, 0), value=0))
+        inputs = {name: torch.cat(values) for name, values in padded.items()}
+        for name in ("pixel_values", "image_grid_thw"):
+            if any(name in row for row in rows):
+                inputs[name] = torch.cat([row[name] for row in rows if name in row])
+        return inputs, width
+
+    def _decode(self, requests: list[_Request]) -> list[tuple[list[int], list[float]]]:
+        inputs, width = self.batch_inputs(requests)
+        sampler = GumbelSampler(requests[0].spec, [r.seed for r in requests], self.banned_ids)
         max_new = min(int(self.config.response_length),
-                      max(1, int(self.config.max_model_len or 1 << 30) - len(first.prompt_ids)))
+                      max(1, int(self.config.max_model_len or 1 << 30) - width))
         start = time.perf_counter()
         with self._model_lock, torch.inference_mode():
-            sequences = self.model.generate(**batch, generation_config=self.generation_config,
+            sequences = self.model.generate(**inputs, generation_config=self.generation_config,
                                             logits_processor=[sampler], max_new_tokens=max_new)
         self.stats.generate_seconds += time.perf_counter() - start
         self.stats.batches += 1
-        self.stats.batch_sizes.append(size)
-        prompt_length = inputs["input_ids"].shape[1]
+        self.stats.batch_sizes.append(len(requests))
         results = []
-        for row in range(size):
-            generated = sequences[row, prompt_length:].tolist()
+        for row in range(len(requests)):
+            generated = sequences[row, width:].tolist()
             length = len(generated)
             for position, token_id in enumerate(generated):
                 if token_id in self.eos_ids:
