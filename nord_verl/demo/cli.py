@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sft-scenes", type=int, default=None, help="scenes in the (deliberately small) SFT split (default: 48)")
     parser.add_argument("--rl-scenes", type=int, default=None, help="scenes in the RL prompt split (default: 96)")
     parser.add_argument("--eval-scenes", type=int, default=None, help="held-out scenes, verl's validation set before and after RL (default: 64)")
-    parser.add_argument("--sft-steps", type=int, default=None, help="SFT optimizer steps of verl.trainer.sft_trainer (default: 100)")
+    parser.add_argument("--sft-steps", type=int, default=None, help="SFT optimizer steps of verl.trainer.sft_trainer (default: 150)")
     parser.add_argument("--sft-batch-size", type=int, default=16, help="SFT batch size")
     parser.add_argument("--sft-lr", type=float, default=5e-3, help="SFT peak learning rate, cosine schedule")
     parser.add_argument("--rl-steps", type=int, default=None, help="RL steps of verl.trainer.main_ppo per algorithm (default: 16)")

@@ -45,7 +45,7 @@ class ModelConfig:
 class SFTConfig:
     """verl SFT of the random-init model on the small split (recipe nord_sft_navsim_cpu)."""
 
-    steps: int = 100
+    steps: int = 150
     batch_size: int = 16
     lr: float = 5e-3  # [1] AdamW peak, cosine; large because the tiny model starts from random weights
 
