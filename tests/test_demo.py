@@ -101,9 +101,16 @@ def quick_runs(tmp_path_factory):
     from nord_verl.demo.pipeline import run_demo
 
     runs = []
-    for name in ("first", "second"):
-        config = quick_config(tmp_path_factory.mktemp(name))
-        runs.append((config, run_demo(config)))
+    workdir = tmp_path_factory.mktemp("workdir")
+    start_dir = os.getcwd()
+    os.chdir(workdir)  # the demo must write nothing into the folder it is started from
+    try:
+        for name in ("first", "second"):
+            config = quick_config(tmp_path_factory.mktemp(name))
+            runs.append((config, run_demo(config)))
+    finally:
+        os.chdir(start_dir)
+    assert sorted(p.name for p in workdir.iterdir()) == [], "the demo wrote into the folder it was started from"
     return runs
 
 

@@ -43,7 +43,7 @@ class _Request:
 
 @dataclass
 class ServerStats:
-    """Counters a test or a user can read with ``server.stats.remote()``."""
+    """Counters a test or a user can read with ``server.get_stats.remote()``."""
 
     requests: int = 0
     batches: int = 0

@@ -7,6 +7,7 @@ This class answers every question verl asks of a platform so that its trainers r
 
 from __future__ import annotations
 
+import logging
 import os
 import types
 from contextlib import contextmanager
@@ -15,15 +16,20 @@ from typing import Any, Optional
 import torch
 from verl.plugin.platform import PlatformBase
 
+logger = logging.getLogger(__name__)
+
 
 def _memory_bytes() -> tuple[int, int]:
     """(available, total) system memory in bytes, from /proc/meminfo where it exists."""
     try:
-        fields = dict(line.split(":", 1) for line in open("/proc/meminfo").read().splitlines() if ":" in line)
+        with open("/proc/meminfo") as meminfo:
+            fields = dict(line.split(":", 1) for line in meminfo.read().splitlines() if ":" in line)
         total = int(fields["MemTotal"].split()[0]) * 1024
         available = int(fields.get("MemAvailable", fields["MemFree"]).split()[0]) * 1024
         return available, total
-    except (OSError, KeyError, ValueError):
+    except (OSError, KeyError, ValueError) as error:
+        # verl only logs these numbers; a machine without /proc/meminfo still trains.
+        logger.warning("/proc/meminfo: %s; reporting 0 bytes of device memory", error)
         return 0, 0
 
 

@@ -261,7 +261,11 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
     if rl_results:
         # verl's validation of the SFT model (step 0 of each run) against transformers' greedy generate.
         first = next(iter(rl_results))
-        answers = validation_answers(runs / first / "validation" / "0.jsonl")
+        dump = runs / first / "validation" / "0.jsonl"
+        answers = validation_answers(dump)
+        missing = sorted({item.sample.sample_id for item in eval_items} - set(answers))
+        if missing:
+            raise ValueError(f"{dump}: verl's validation has no answer for {len(missing)} eval scene(s), e.g. {missing[0]}")
         direct = greedy_answers(sft_model, [item.sample for item in eval_items], prompt_config, codebook,
                                 max_new_tokens=MAX_RESPONSE_TOKENS)
         checks["sft_answers_compared"] = len(direct)

@@ -70,7 +70,9 @@ def divergence_gaps(model_dir: str | Path, samples: list[DrivingSample], prompt_
         # The dumps drop EOS; where one answer is a prefix of the other, EOS is where they part.
         ids_a = tokenizer(a, add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
         ids_b = tokenizer(b, add_special_tokens=False)["input_ids"] + [tokenizer.eos_token_id]
-        first = next(i for i, (x, y) in enumerate(zip(ids_a, ids_b)) if x != y)
+        first = next((i for i, (x, y) in enumerate(zip(ids_a, ids_b)) if x != y), None)
+        if first is None:  # the two strings differ only in how they spell the same tokens
+            continue
         inputs = processor_inputs(processor, sample, prompt_config, codebook)
         prefix = torch.tensor([ids_b[:first]], dtype=torch.long)
         inputs["input_ids"] = torch.cat([inputs["input_ids"], prefix], dim=1)

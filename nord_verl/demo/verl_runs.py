@@ -133,7 +133,13 @@ def sft_command(train_files: list[str], val_files: list[str], model: Path, out: 
         f"trainer.default_local_dir={out}",
         "trainer.resume_mode=disable",
         "trainer.logger=[console,file]",
+        hydra_run_dir(out),
     ]
+
+
+def hydra_run_dir(out: Path) -> str:
+    """Hydra's run folder inside the stage's output: by default it is ``outputs/<date>/<time>`` under the caller's working directory."""
+    return f"hydra.run.dir={Path(out) / 'hydra'}"
 
 
 def merge_command(step_dir: Path, target: Path) -> list[str]:
@@ -179,6 +185,7 @@ def rl_command(algorithm: str, train_files: list[str], val_files: list[str], mod
         f"trainer.validation_data_dir={out / 'validation'}",
         "trainer.resume_mode=disable",
         "trainer.logger=[console,file]",
+        hydra_run_dir(out),
     ]
 
 

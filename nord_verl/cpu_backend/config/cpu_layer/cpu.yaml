@@ -34,7 +34,7 @@ actor_rollout_ref:
       # No inductor compile of the entropy kernel (needs a C++ toolchain per shape, slow on CPU).
       use_torch_compile: False
 
-      # fp32 end to end: the rollout's log-probs then match the actor's to ~1e-6.
+      # fp32 end to end: the rollout's log-probs then match the actor's to ≤ 2.3e-7 (docs/cpu_training.md, Measured).
       mixed_precision:
         # Parameters in the forward.
         param_dtype: fp32
