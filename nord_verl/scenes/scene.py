@@ -246,32 +246,39 @@ class Scene:
     @classmethod
     def from_bytes(cls, data: bytes, source: str = "<bytes>") -> Scene:
         """Inverse of :meth:`to_bytes`; any damage is a :class:`SceneFormatError` naming `source`."""
-        try:
-            with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-                arrays = {name: npz[name] for name in npz.files}
-            meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
-        except Exception as e:  # any corruption of the container is a format error of this blob
-            raise SceneFormatError(f"{source}: not a nord scene v1 binary record ({type(e).__name__}: {e})") from None
-        if not isinstance(meta, dict):
-            raise SceneFormatError(f"{source}: binary record meta is a {type(meta).__name__}, not an object")
-        if meta.get("format") != SCENE_FORMAT:
-            raise SceneFormatError(f"{source}: field 'format': expected {SCENE_FORMAT!r}, got {meta.get('format')!r}")
-        for name in _BINARY_ARRAYS:
-            if name not in arrays:
-                raise SceneFormatError(f"{source}: binary record lacks the array {name!r}")
-        for name in _BINARY_META:
-            if name not in meta:
-                raise SceneFormatError(f"{source}: binary record lacks the meta field {name!r}")
-        try:
-            fields = _binary_fields(arrays, meta, source)
-        except SceneFormatError:
-            raise
-        except _MALFORMED as e:
-            raise SceneFormatError(f"{source}: damaged binary record ({type(e).__name__}: {e})") from None
-        return cls(**fields, source=source)
+        return cls(**decode_binary_record(data, source, SCENE_FORMAT, _BINARY_ARRAYS, _BINARY_META, _binary_fields),
+                   source=source)
 
 
 _MALFORMED = (TypeError, ValueError, KeyError, IndexError, AttributeError, OverflowError, RecursionError, shapely.errors.GEOSException)
+
+
+def decode_binary_record(data: bytes, source: str, scene_format: str, array_names: tuple[str, ...],
+                         meta_names: tuple[str, ...], fields_of) -> dict[str, Any]:
+    """The scene fields of an ``np.savez`` record: its format checked, every named array and meta
+    field present, then ``fields_of(arrays, meta, source)``; any damage is a :class:`SceneFormatError`."""
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
+            arrays = {name: npz[name] for name in npz.files}
+        meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
+    except Exception as e:  # any corruption of the container is a format error of this blob
+        raise SceneFormatError(f"{source}: not a {scene_format} binary record ({type(e).__name__}: {e})") from None
+    if not isinstance(meta, dict):
+        raise SceneFormatError(f"{source}: binary record meta is a {type(meta).__name__}, not an object")
+    if meta.get("format") != scene_format:
+        raise SceneFormatError(f"{source}: field 'format': expected {scene_format!r}, got {meta.get('format')!r}")
+    for name in array_names:
+        if name not in arrays:
+            raise SceneFormatError(f"{source}: binary record lacks the array {name!r}")
+    for name in meta_names:
+        if name not in meta:
+            raise SceneFormatError(f"{source}: binary record lacks the meta field {name!r}")
+    try:
+        return fields_of(arrays, meta, source)
+    except SceneFormatError:
+        raise
+    except _MALFORMED as e:
+        raise SceneFormatError(f"{source}: damaged binary record ({type(e).__name__}: {e})") from None
 
 
 def _binary_fields(arrays: Mapping[str, np.ndarray], meta: Mapping[str, Any], source: str) -> dict[str, Any]:

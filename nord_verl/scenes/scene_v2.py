@@ -58,6 +58,7 @@ from nord_verl.scenes.scene import (
     _string,
     _validate,
     _validate_map,
+    decode_binary_record,
 )
 from nord_verl.untrusted import read_json
 from nord_verl.vehicle import VehicleParameters
@@ -176,22 +177,9 @@ class SceneV2(Scene):
 
     @classmethod
     def from_bytes(cls, data: bytes, source: str = "<bytes>") -> SceneV2:
-        """Inverse of :meth:`to_bytes`."""
-        arrays, meta = _load_npz(data, source)
-        if meta.get("format") != SCENE_FORMAT_V2:
-            raise SceneFormatError(f"{source}: field 'format': expected {SCENE_FORMAT_V2!r}, got {meta.get('format')!r}")
-        for name in _BINARY_ARRAYS + _V2_ARRAYS:
-            if name not in arrays:
-                raise SceneFormatError(f"{source}: binary record lacks the array {name!r}")
-        for name in _BINARY_META + _V2_META:
-            if name not in meta:
-                raise SceneFormatError(f"{source}: binary record lacks the meta field {name!r}")
-        try:
-            fields = _binary_fields_v2(arrays, meta, source)
-        except SceneFormatError:
-            raise
-        except _MALFORMED as e:
-            raise SceneFormatError(f"{source}: damaged binary record ({type(e).__name__}: {e})") from None
+        """Inverse of :meth:`to_bytes`; any damage is a :class:`SceneFormatError` naming `source`."""
+        fields = decode_binary_record(data, source, SCENE_FORMAT_V2, _BINARY_ARRAYS + _V2_ARRAYS,
+                                      _BINARY_META + _V2_META, _binary_fields_v2)
         return cls(**fields, source=source)
 
 
@@ -265,18 +253,6 @@ def _binary_format(data: bytes) -> str | None:
             return json.loads(npz["meta"].tobytes().decode("utf-8")).get("format")
     except Exception:  # a damaged blob: the full reader reports it
         return None
-
-
-def _load_npz(data: bytes, source: str) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
-    try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as npz:
-            arrays = {name: npz[name] for name in npz.files}
-        meta = json.loads(arrays["meta"].tobytes().decode("utf-8"))
-    except Exception as e:  # any corruption of the container is a format error of this blob
-        raise SceneFormatError(f"{source}: not a nord scene binary record ({e})") from None
-    if not isinstance(meta, dict):
-        raise SceneFormatError(f"{source}: binary record meta is a JSON {type(meta).__name__}, not an object")
-    return arrays, meta
 
 
 def _ragged(polygons: np.ndarray, source: str, field_name: str):
