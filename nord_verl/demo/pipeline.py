@@ -253,9 +253,11 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
 
     training: dict[str, list[dict]] = {}
     checks: dict[str, float] = {}
+    sft_validations: dict[str, EvalResult] = {}
     for algorithm, result in rl_results.items():
         validation = runs / algorithm / "validation"
-        evals.setdefault("SFT", eval_from_validation(validation / "0.jsonl"))
+        sft_validations[algorithm] = eval_from_validation(validation / "0.jsonl")
+        evals.setdefault("SFT", sft_validations[algorithm])
         evals[f"SFT + {ALGORITHMS[algorithm]}"] = eval_from_validation(validation / f"{config.rl.steps}.jsonl")
         training[algorithm] = training_rows(result.records(), runs / algorithm / "rollouts", config.codebook_vocab)
     if rl_results:
@@ -273,9 +275,8 @@ def run_demo(config: DemoConfig = DemoConfig()) -> DemoSummary:
         gaps = divergence_gaps(sft_model, [item.sample for item in eval_items], prompt_config, codebook,
                                {token: record["output"] for token, record in answers.items()}, direct)
         checks["sft_largest_logit_gap_where_they_differ"] = max(gaps.values(), default=0.0)
-        for algorithm in rl_results:
-            other = eval_from_validation(runs / algorithm / "validation" / "0.jsonl")
-            checks[f"sft_validation_pdms_{algorithm}"] = other.pdms
+        for algorithm, sft_validation in sft_validations.items():
+            checks[f"sft_validation_pdms_{algorithm}"] = sft_validation.pdms
         lap("checks")
     evals = {k: evals[k] for k in ("constant velocity", "expert", "expert via codebook", "SFT", *[f"SFT + {ALGORITHMS[a]}" for a in config.algorithms]) if k in evals}
     timings["total"] = time.perf_counter() - start
